@@ -1,0 +1,38 @@
+# Builds the op library from the same sources as setup.py, for C++ work (IDEs, sanitizers, linking
+# the ops into a C++ program). The Python package is built by setup.py; this is not needed for it.
+#
+#   cmake -S . -B build/cmake -DCMAKE_PREFIX_PATH="$(python -c 'import torch; print(torch.utils.cmake_prefix_path)')"
+#   cmake --build build/cmake -j2
+#
+# DCVSM_CUDA=ON adds the CUDA kernels (needs a CUDA build of torch and a toolkit).
+cmake_minimum_required(VERSION 3.18)
+project(dcvsm_ext LANGUAGES CXX)
+
+option(DCVSM_CUDA "Build the CUDA kernels" OFF)
+set(CMAKE_CXX_STANDARD 17)
+set(CMAKE_CXX_STANDARD_REQUIRED ON)
+if(NOT CMAKE_BUILD_TYPE)
+  set(CMAKE_BUILD_TYPE Release)
+endif()
+
+if(DCVSM_CUDA)
+  enable_language(CUDA)
+  set(CMAKE_CUDA_ARCHITECTURES 90)
+endif()
+
+find_package(Torch REQUIRED)
+find_package(Python3 REQUIRED COMPONENTS Development.Module)
+find_package(OpenMP REQUIRED)
+
+file(GLOB SOURCES CONFIGURE_DEPENDS csrc/*.cpp csrc/cpu/*.cpp)
+if(DCVSM_CUDA)
+  file(GLOB CUDA_SOURCES CONFIGURE_DEPENDS csrc/cuda/*.cu)
+  list(APPEND SOURCES ${CUDA_SOURCES})
+endif()
+message(STATUS "dcvsm_ext: CUDA kernels ${DCVSM_CUDA}")
+
+# Named _C like the Python extension, so `torch.ops.load_library` can load either.
+add_library(dcvsm_ext_C SHARED ${SOURCES})
+set_target_properties(dcvsm_ext_C PROPERTIES OUTPUT_NAME _C PREFIX "")
+target_compile_options(dcvsm_ext_C PRIVATE $<$<COMPILE_LANGUAGE:CXX>:-O3>)
+target_link_libraries(dcvsm_ext_C PRIVATE ${TORCH_LIBRARIES} Python3::Module OpenMP::OpenMP_CXX)

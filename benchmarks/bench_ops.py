@@ -1,0 +1,68 @@
+"""Each op at the KITTI working size (B=1, 384x1248 input: 96x312 features, 48 disparities), forward
+and forward+backward, three implementations side by side in one run: the reference loop
+(`dcvsm_ext.reference`, the authors' formulation), the best pure-PyTorch formulation we could write
+(`torch_formulations.py`) and the fused op (`dcvsm_ext`). Each result is checked after timing.
+
+    pytest benchmarks/bench_ops.py --benchmark-json=ops.json && python benchmarks/speedup_table.py ops.json
+"""
+
+import functools
+
+import pytest
+import torch
+
+import dcvsm_ext
+import torch_formulations
+from conftest import devices, synchronized
+from dcvsm_ext.testing import KITTI_SHAPES, OPS, make_inputs
+
+IMPLS = {"reference": dcvsm_ext.reference, "torch": torch_formulations, "ext": dcvsm_ext}
+
+
+@functools.cache
+def inputs(op, device):
+    return make_inputs(op, KITTI_SHAPES[op], torch.float32, device, seed=0)
+
+
+@functools.cache
+def expected(op, device):
+    args, _ = inputs(op, device)
+    return getattr(dcvsm_ext.reference, op)(*[a.double() if torch.is_tensor(a) else a for a in args]).float()
+
+
+def check(out, op, device):
+    want = expected(op, device)
+    error = (out.detach() - want).abs().max().item()
+    assert error <= 1e-4 * max(1.0, want.abs().max().item()), f"{op}: max error {error}"
+
+
+@pytest.mark.parametrize("impl", list(IMPLS))
+@pytest.mark.parametrize("device", devices())
+@pytest.mark.parametrize("op", OPS)
+def test_forward(benchmark, rounds, op, device, impl):
+    benchmark.group = f"{op} forward {device}"
+    args, _ = inputs(op, device)
+    fn = getattr(IMPLS[impl], op)
+    with torch.no_grad():
+        out = benchmark.pedantic(synchronized(lambda: fn(*args), device), rounds=rounds, warmup_rounds=1)
+    check(out, op, device)
+
+
+@pytest.mark.parametrize("impl", list(IMPLS))
+@pytest.mark.parametrize("device", devices())
+@pytest.mark.parametrize("op", OPS)
+def test_forward_backward(benchmark, rounds, op, device, impl):
+    benchmark.group = f"{op} forward+backward {device}"
+    args, differentiable = inputs(op, device)
+    args = [a.detach().requires_grad_(True) if i in differentiable else a for i, a in enumerate(args)]
+    fn = getattr(IMPLS[impl], op)
+    grad_out = torch.ones_like(fn(*args))
+
+    def step():
+        out = fn(*args)
+        grads = torch.autograd.grad(out, [args[i] for i in differentiable], grad_out)
+        return out, grads
+
+    out, grads = benchmark.pedantic(synchronized(step, device), rounds=rounds, warmup_rounds=1)
+    check(out, op, device)
+    assert all(torch.isfinite(g).all() for g in grads)

@@ -1,0 +1,43 @@
+"""Prints a markdown table of medians and speedups from a pytest-benchmark JSON file.
+
+    python benchmarks/speedup_table.py ops.json [model.json ...]
+
+Rows are benchmark groups; columns are the implementations (the `impl` parameter); the speedups are
+each implementation's median against the reference's, measured in the same run.
+"""
+
+import json
+import platform
+import sys
+from collections import defaultdict
+
+
+def table(paths):
+    groups = defaultdict(dict)
+    machine = None
+    for path in paths:
+        with open(path) as f:
+            data = json.load(f)
+        machine = machine or data.get("machine_info", {})
+        for bench in data["benchmarks"]:
+            groups[bench["group"]][bench["params"]["impl"]] = bench["stats"]["median"]
+    impls = [i for i in ("reference", "torch", "ext") if any(i in g for g in groups.values())]
+    impls += sorted({i for g in groups.values() for i in g} - set(impls))
+    lines = [f"machine: {machine.get('cpu', {}).get('brand_raw', platform.processor())}, "
+             f"{machine.get('cpu', {}).get('count', '?')} cores, python {machine.get('python_version', '?')}", "",
+             "| group | " + " | ".join(f"{i} median (ms)" for i in impls) + " | "
+             + " | ".join(f"{i} speedup" for i in impls if i != "reference") + " |",
+             "|" + "---|" * (1 + 2 * len(impls) - 1)]
+    for name in sorted(groups):
+        g = groups[name]
+        ref = g.get("reference")
+        medians = [f"{g[i] * 1e3:.2f}" if i in g else "" for i in impls]
+        speedups = [f"{ref / g[i]:.1f}x" if ref and i in g else "" for i in impls if i != "reference"]
+        lines.append(f"| {name} | " + " | ".join(medians) + " | " + " | ".join(speedups) + " |")
+    return "\n".join(lines)
+
+
+if __name__ == "__main__":
+    if len(sys.argv) < 2:
+        raise SystemExit(__doc__)
+    print(table(sys.argv[1:]))

@@ -1,0 +1,62 @@
+// Argument checks for the raw ops (torch.ops.dcvsm_ext.*), shared by the CPU and CUDA kernels.
+// The Python wrappers check the same things first with friendlier messages; these keep a direct
+// call of the op from ever reading out of bounds.
+#pragma once
+
+#include <ATen/ATen.h>
+
+namespace dcvsm_ext {
+
+inline void check_floating(const char* op, const char* name, const at::Tensor& t, int64_t ndim) {
+  TORCH_CHECK_TYPE(at::isFloatingType(t.scalar_type()), op, ": ", name, " must be a floating tensor, got ",
+                   t.scalar_type());
+  TORCH_CHECK_VALUE(t.dim() == ndim, op, ": ", name, " must be ", ndim, "-D, got ", t.dim(), "-D");
+}
+
+inline void check_same_device_dtype(const char* op, const at::Tensor& a, const at::Tensor& b) {
+  TORCH_CHECK_VALUE(a.device() == b.device(), op, ": inputs must be on one device, got ", a.device(), " and ",
+                    b.device());
+  TORCH_CHECK_TYPE(a.scalar_type() == b.scalar_type(), op, ": inputs must have one dtype, got ",
+                   a.scalar_type(), " and ", b.scalar_type());
+}
+
+// left, right: [B, C, H, W] of one shape; max_disp >= 1; num_groups (if > 0) divides C.
+inline void check_feature_pair(const char* op, const at::Tensor& left, const at::Tensor& right, int64_t max_disp,
+                               int64_t num_groups) {
+  check_floating(op, "left", left, 4);
+  check_floating(op, "right", right, 4);
+  check_same_device_dtype(op, left, right);
+  TORCH_CHECK_VALUE(left.sizes() == right.sizes(), op, ": left and right must have one shape, got ",
+                    left.sizes(), " and ", right.sizes());
+  TORCH_CHECK_VALUE(max_disp >= 1, op, ": max_disp must be >= 1, got ", max_disp);
+  TORCH_CHECK_VALUE(num_groups >= 1 && left.size(1) % num_groups == 0, op, ": num_groups (", num_groups,
+                    ") must be >= 1 and divide C (", left.size(1), ")");
+}
+
+// grad_volume: [B, channels, D, H, W] matching the forward's output.
+inline void check_volume_grad(const char* op, const at::Tensor& grad, const at::Tensor& left, int64_t channels,
+                              int64_t max_disp) {
+  check_floating(op, "grad_volume", grad, 5);
+  check_same_device_dtype(op, grad, left);
+  TORCH_CHECK_VALUE(grad.sizes() == at::IntArrayRef({left.size(0), channels, max_disp, left.size(2), left.size(3)}),
+                    op, ": grad_volume has shape ", grad.sizes(), ", expected [", left.size(0), ", ", channels,
+                    ", ", max_disp, ", ", left.size(2), ", ", left.size(3), "]");
+}
+
+inline void check_topk(const char* op, const at::Tensor& cost, int64_t k) {
+  check_floating(op, "cost", cost, 4);
+  TORCH_CHECK_VALUE(k >= 1 && k <= cost.size(1), op, ": k must be in [1, D=", cost.size(1), "], got ", k);
+}
+
+inline void check_upsample(const char* op, const at::Tensor& disparity, const at::Tensor& weights) {
+  check_floating(op, "disparity", disparity, 4);
+  check_floating(op, "weights", weights, 4);
+  check_same_device_dtype(op, disparity, weights);
+  const auto b = disparity.size(0), h = disparity.size(2), w = disparity.size(3);
+  TORCH_CHECK_VALUE(disparity.size(1) == 1, op, ": disparity must be [B, 1, h, w], got ", disparity.sizes());
+  TORCH_CHECK_VALUE(weights.sizes() == at::IntArrayRef({b, 9, 4 * h, 4 * w}), op,
+                    ": weights must be [B, 9, 4h, 4w], got ", weights.sizes(), " for disparity ",
+                    disparity.sizes());
+}
+
+}  // namespace dcvsm_ext

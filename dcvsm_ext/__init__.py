@@ -1,0 +1,45 @@
+"""Fused cost-volume ops for stereo networks (DCVSMNet, GwcNet, CoEx, ACVNet...), CPU and CUDA.
+
+    import dcvsm_ext
+    volume = dcvsm_ext.gwc_volume(left, right, max_disp=48, num_groups=20)
+
+Every op has a pure-PyTorch twin of the same name in `dcvsm_ext.reference` that defines its numbers.
+"""
+
+import torch
+
+try:
+    from . import _C  # noqa: F401  (loading the library registers the ops with torch)
+except ImportError as error:  # pragma: no cover - only without a built extension
+    raise ImportError(
+        "dcvsm_ext's compiled library is missing or does not match this torch: reinstall with "
+        "`pip install --no-build-isolation .` from the source folder"
+    ) from error
+
+from . import _registrations  # noqa: F401,E402  (fake kernels and autograd)
+from . import reference  # noqa: E402
+from .ops import (  # noqa: E402
+    concat_volume,
+    context_upsample,
+    gwc_subtract_volume,
+    gwc_volume,
+    norm_correlation_volume,
+    topk_regression,
+)
+
+
+def has_cuda() -> bool:
+    """True when the CUDA kernels were compiled into this build."""
+    return torch._C._dispatch_has_kernel_for_dispatch_key("dcvsm_ext::gwc_volume", "CUDA")
+
+
+__all__ = [
+    "gwc_volume",
+    "gwc_subtract_volume",
+    "norm_correlation_volume",
+    "concat_volume",
+    "topk_regression",
+    "context_upsample",
+    "has_cuda",
+    "reference",
+]

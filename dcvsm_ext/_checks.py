@@ -1,0 +1,76 @@
+"""Argument checks shared by the fused ops (`dcvsm_ext.ops`) and their references.
+
+Both paths call the same checks, so a bad input gives the same error from either: `TypeError` for a
+wrong type or dtype, `ValueError` for a wrong shape or value, each naming the argument.
+"""
+
+from __future__ import annotations
+
+import torch
+
+_FLOAT_DTYPES_CPU = (torch.float32, torch.float64)
+# The CUDA kernels accumulate half and bfloat16 in float32.
+_FLOAT_DTYPES_CUDA = (torch.float32, torch.float64, torch.float16, torch.bfloat16)
+
+
+def check_tensor(name: str, t, ndim: int) -> None:
+    if not isinstance(t, torch.Tensor):
+        raise TypeError(f"{name} must be a torch.Tensor, got {type(t).__name__}")
+    allowed = _FLOAT_DTYPES_CUDA if t.device.type == "cuda" else _FLOAT_DTYPES_CPU
+    if t.dtype not in allowed:
+        names = ", ".join(str(d).replace("torch.", "") for d in allowed)
+        raise TypeError(f"{name} must be a floating tensor ({names}) on {t.device.type}, got {t.dtype}")
+    if t.dim() != ndim:
+        raise ValueError(f"{name} must be a {ndim}-D tensor, got shape {tuple(t.shape)}")
+
+
+def check_same(name_a: str, a: torch.Tensor, name_b: str, b: torch.Tensor) -> None:
+    if a.device != b.device:
+        raise ValueError(f"{name_a} and {name_b} must be on the same device, got {a.device} and {b.device}")
+    if a.dtype != b.dtype:
+        raise TypeError(f"{name_a} and {name_b} must have the same dtype, got {a.dtype} and {b.dtype}")
+
+
+def check_positive_int(name: str, value) -> None:
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise TypeError(f"{name} must be an int, got {type(value).__name__}")
+    if value < 1:
+        raise ValueError(f"{name} must be >= 1, got {value}")
+
+
+def check_feature_pair(left, right, max_disp) -> None:
+    """left, right: Tensor[B, C, H, W] of equal shape; max_disp >= 1 (it may exceed W)."""
+    check_tensor("left", left, 4)
+    check_tensor("right", right, 4)
+    check_same("left", left, "right", right)
+    if left.shape != right.shape:
+        raise ValueError(f"left and right must have the same shape, got {tuple(left.shape)} and {tuple(right.shape)}")
+    check_positive_int("max_disp", max_disp)
+
+
+def check_groups(channels: int, num_groups) -> None:
+    check_positive_int("num_groups", num_groups)
+    if channels % num_groups != 0:
+        raise ValueError(f"num_groups ({num_groups}) must divide the channel count C ({channels})")
+
+
+def check_topk(cost, k) -> None:
+    """cost: Tensor[B, D, H, W]; 1 <= k <= D."""
+    check_tensor("cost", cost, 4)
+    check_positive_int("k", k)
+    if k > cost.shape[1]:
+        raise ValueError(f"k ({k}) must be at most the number of disparities D ({cost.shape[1]})")
+
+
+def check_upsample(disparity, weights) -> None:
+    """disparity: Tensor[B, 1, h, w]; weights: Tensor[B, 9, 4h, 4w]."""
+    check_tensor("disparity", disparity, 4)
+    check_tensor("weights", weights, 4)
+    check_same("disparity", disparity, "weights", weights)
+    b, c, h, w = disparity.shape
+    if c != 1:
+        raise ValueError(f"disparity must be [B, 1, h, w], got shape {tuple(disparity.shape)}")
+    expected = (b, 9, 4 * h, 4 * w)
+    if tuple(weights.shape) != expected:
+        raise ValueError(f"weights must be [B, 9, 4h, 4w] = {list(expected)} for disparity of shape "
+                         f"{tuple(disparity.shape)}, got {tuple(weights.shape)}")

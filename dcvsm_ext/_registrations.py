@@ -1,0 +1,121 @@
+"""Fake (meta) kernels and autograd formulas of the ops, registered with torch.library.
+
+The fake kernels give torch.compile and opcheck the output shapes; the autograd formulas call the
+backward ops, which have kernels of their own (csrc/cpu, csrc/cuda).
+"""
+
+from __future__ import annotations
+
+import torch
+
+_ops = torch.ops.dcvsm_ext
+
+
+def _volume_fake(channels_of):
+    def fake(left, right, max_disp, *groups):
+        b, c, h, w = left.shape
+        return left.new_empty([b, channels_of(c, *groups), max_disp, h, w])
+
+    return fake
+
+
+def _pair_fake(grad_volume, left, right, *args):
+    return torch.empty_like(left), torch.empty_like(right)
+
+
+torch.library.register_fake("dcvsm_ext::gwc_volume")(_volume_fake(lambda c, g: g))
+torch.library.register_fake("dcvsm_ext::gwc_subtract_volume")(_volume_fake(lambda c, g: g))
+torch.library.register_fake("dcvsm_ext::norm_correlation_volume")(_volume_fake(lambda c: 1))
+torch.library.register_fake("dcvsm_ext::concat_volume")(_volume_fake(lambda c: 2 * c))
+for _name in ("gwc_volume", "gwc_subtract_volume", "norm_correlation_volume"):
+    torch.library.register_fake(f"dcvsm_ext::{_name}_backward")(_pair_fake)
+
+
+@torch.library.register_fake("dcvsm_ext::concat_volume_backward")
+def _(grad_volume):
+    b, c2, _, h, w = grad_volume.shape
+    return grad_volume.new_empty([b, c2 // 2, h, w]), grad_volume.new_empty([b, c2 // 2, h, w])
+
+
+@torch.library.register_fake("dcvsm_ext::topk_regression")
+def _(cost, k):
+    b, _, h, w = cost.shape
+    return cost.new_empty([b, 1, h, w]), cost.new_empty([b, k, h, w], dtype=torch.long), cost.new_empty([b, k, h, w])
+
+
+@torch.library.register_fake("dcvsm_ext::topk_regression_backward")
+def _(grad_disparity, indices, probs, max_disp):
+    b, _, h, w = probs.shape
+    return probs.new_empty([b, max_disp, h, w])
+
+
+@torch.library.register_fake("dcvsm_ext::context_upsample")
+def _(disparity, weights):
+    b, _, h, w = disparity.shape
+    return disparity.new_empty([b, 4 * h, 4 * w])
+
+
+@torch.library.register_fake("dcvsm_ext::context_upsample_backward")
+def _(grad_upsampled, disparity, weights):
+    return torch.empty_like(disparity), torch.empty_like(weights)
+
+
+# Autograd. Each formula saves what its backward op takes; the volumes save their inputs.
+def _save_inputs(ctx, inputs, output):
+    ctx.save_for_backward(inputs[0], inputs[1])
+    ctx.args = inputs[2:]
+
+
+def _volume_backward(name):
+    backward_op = getattr(_ops, f"{name}_backward")
+
+    def backward(ctx, grad_volume):
+        left, right = ctx.saved_tensors
+        grad_left, grad_right = backward_op(grad_volume, left, right, *ctx.args)
+        return (grad_left, grad_right) + (None,) * len(ctx.args)
+
+    return backward
+
+
+for _name in ("gwc_volume", "gwc_subtract_volume", "norm_correlation_volume"):
+    torch.library.register_autograd(f"dcvsm_ext::{_name}", _volume_backward(_name), setup_context=_save_inputs)
+
+
+def _concat_backward(ctx, grad_volume):
+    grad_left, grad_right = _ops.concat_volume_backward(grad_volume)
+    return grad_left, grad_right, None
+
+
+def _no_context(ctx, inputs, output):
+    pass
+
+
+torch.library.register_autograd("dcvsm_ext::concat_volume", _concat_backward, setup_context=_no_context)
+
+
+def _topk_setup(ctx, inputs, output):
+    cost, _ = inputs
+    _, indices, probs = output
+    ctx.mark_non_differentiable(indices, probs)
+    ctx.save_for_backward(indices, probs)
+    ctx.max_disp = cost.shape[1]
+
+
+def _topk_backward(ctx, grad_disparity, _grad_indices, _grad_probs):
+    indices, probs = ctx.saved_tensors
+    return _ops.topk_regression_backward(grad_disparity, indices, probs, ctx.max_disp), None
+
+
+torch.library.register_autograd("dcvsm_ext::topk_regression", _topk_backward, setup_context=_topk_setup)
+
+
+def _upsample_setup(ctx, inputs, output):
+    ctx.save_for_backward(*inputs)
+
+
+def _upsample_backward(ctx, grad_upsampled):
+    disparity, weights = ctx.saved_tensors
+    return tuple(_ops.context_upsample_backward(grad_upsampled, disparity, weights))
+
+
+torch.library.register_autograd("dcvsm_ext::context_upsample", _upsample_backward, setup_context=_upsample_setup)

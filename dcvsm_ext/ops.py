@@ -1,0 +1,75 @@
+"""The fused ops: typed wrappers around torch.ops.dcvsm_ext.* that check their arguments.
+
+Each computes the same numbers as its namesake in `dcvsm_ext.reference` (up to float rounding), in one
+pass and without a Python loop, with a fused backward. They work under autograd, torch.compile
+(fullgraph) and torch.library.opcheck. CPU: float32 and float64; CUDA: also float16 and bfloat16.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from . import _checks
+
+_ops = torch.ops.dcvsm_ext
+
+
+def gwc_volume(left: torch.Tensor, right: torch.Tensor, max_disp: int, num_groups: int) -> torch.Tensor:
+    """Group-wise correlation volume (mean over each group's channels of left * shifted right).
+
+    left, right: Tensor[B, C, H, W] with C divisible by num_groups; max_disp: D >= 1 (may exceed W)
+    -> Tensor[B, num_groups, D, H, W], 0 where x < d.
+    """
+    _checks.check_feature_pair(left, right, max_disp)
+    _checks.check_groups(left.shape[1], num_groups)
+    return _ops.gwc_volume(left, right, max_disp, num_groups)
+
+
+def gwc_subtract_volume(left: torch.Tensor, right: torch.Tensor, max_disp: int, num_groups: int) -> torch.Tensor:
+    """Group-wise subtraction volume (sum over each group's channels of (left - shifted right)^2).
+
+    left, right: Tensor[B, C, H, W] with C divisible by num_groups; max_disp: D >= 1
+    -> Tensor[B, num_groups, D, H, W], 0 where x < d.
+    """
+    _checks.check_feature_pair(left, right, max_disp)
+    _checks.check_groups(left.shape[1], num_groups)
+    return _ops.gwc_subtract_volume(left, right, max_disp, num_groups)
+
+
+def norm_correlation_volume(left: torch.Tensor, right: torch.Tensor, max_disp: int) -> torch.Tensor:
+    """Norm correlation volume (mean over channels of the product of the L2-normalised features,
+    each norm plus 1e-5).
+
+    left, right: Tensor[B, C, H, W]; max_disp: D >= 1 -> Tensor[B, 1, D, H, W], 0 where x < d.
+    """
+    _checks.check_feature_pair(left, right, max_disp)
+    return _ops.norm_correlation_volume(left, right, max_disp)
+
+
+def concat_volume(left: torch.Tensor, right: torch.Tensor, max_disp: int) -> torch.Tensor:
+    """Concatenation volume: left features at every disparity, then the right features shifted by d.
+
+    left, right: Tensor[B, C, H, W]; max_disp: D >= 1 -> Tensor[B, 2C, D, H, W].
+    """
+    _checks.check_feature_pair(left, right, max_disp)
+    return _ops.concat_volume(left, right, max_disp)
+
+
+def topk_regression(cost: torch.Tensor, k: int = 2) -> torch.Tensor:
+    """Soft regression over the k largest costs of each pixel (disparity samples 0..D-1).
+
+    cost: Tensor[B, D, H, W]; 1 <= k <= D -> Tensor[B, 1, H, W]. Among equal costs the smaller
+    disparity is taken first.
+    """
+    _checks.check_topk(cost, k)
+    return _ops.topk_regression(cost, k)[0]
+
+
+def context_upsample(disparity: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
+    """Superpixel upsampling by 4: each output pixel is the weighted sum of the 3x3 neighbourhood
+    (zero padded) of its parent; the weights are usually a softmax over their 9 channels.
+
+    disparity: Tensor[B, 1, h, w], weights: Tensor[B, 9, 4h, 4w] -> Tensor[B, 4h, 4w].
+    """
+    _checks.check_upsample(disparity, weights)
+    return _ops.context_upsample(disparity, weights)

@@ -1,0 +1,54 @@
+"""Builds dcvsm_ext._C (the C++/CUDA op library) and installs the dcvsm_ext and dcvsmnet packages.
+
+CUDA kernels are built when the installed torch has CUDA (torch.version.cuda) and a CUDA toolkit is
+found; DCVSM_CUDA=1 forces them (the build fails without a toolkit), DCVSM_CUDA=0 forbids them.
+The decision is printed. Install with `pip install --no-build-isolation .` so that pip builds against
+the torch already installed instead of fetching another into a build environment.
+"""
+
+import glob
+import os
+
+from setuptools import find_packages, setup
+from torch.utils.cpp_extension import CUDA_HOME, BuildExtension, CppExtension, CUDAExtension
+import torch
+
+
+def build_cuda() -> bool:
+    switch = os.environ.get("DCVSM_CUDA", "auto").lower()
+    if switch not in ("auto", "0", "1"):
+        raise SystemExit(f"DCVSM_CUDA must be auto, 0 or 1, got {switch!r}")
+    available = torch.version.cuda is not None and CUDA_HOME is not None
+    if switch == "1" and not available:
+        raise SystemExit(f"DCVSM_CUDA=1 but torch.version.cuda={torch.version.cuda!r}, CUDA_HOME={CUDA_HOME!r}")
+    cuda = available if switch == "auto" else switch == "1"
+    print(f"dcvsm_ext: building CPU kernels{' and CUDA kernels' if cuda else ' only'} "
+          f"(DCVSM_CUDA={switch}, torch.version.cuda={torch.version.cuda}, CUDA_HOME={CUDA_HOME})")
+    return cuda
+
+
+def extension():
+    cuda = build_cuda()
+    sources = sorted(glob.glob("csrc/*.cpp") + glob.glob("csrc/cpu/*.cpp"))
+    # at::parallel_for is OpenMP in torch's CPU builds: without -fopenmp the extension's loops run serially.
+    cxx = ["-O3", "-fopenmp", "-std=c++17"]
+    if not cuda:
+        return CppExtension("dcvsm_ext._C", sources, extra_compile_args={"cxx": cxx}, extra_link_args=["-fopenmp"])
+    nvcc = ["-O3", "-std=c++17", "-gencode=arch=compute_90,code=sm_90",
+            "-gencode=arch=compute_90,code=compute_90"]
+    return CUDAExtension("dcvsm_ext._C", sources + sorted(glob.glob("csrc/cuda/*.cu")),
+                         extra_compile_args={"cxx": cxx, "nvcc": nvcc}, extra_link_args=["-fopenmp"])
+
+
+setup(
+    name="dcvsmnet",
+    version="0.1.0",
+    description="DCVSMNet stereo matching with fused cost-volume ops (C++/CUDA torch extension)",
+    packages=["dcvsm_ext"] + find_packages("python"),
+    package_dir={"dcvsm_ext": "dcvsm_ext", "": "python"},
+    ext_modules=[extension()],
+    cmdclass={"build_ext": BuildExtension},
+    python_requires=">=3.9",
+    install_requires=["torch>=2.4", "numpy"],
+    extras_require={"test": ["pytest", "pytest-benchmark", "hypothesis", "scikit-image"]},
+)

@@ -1,0 +1,86 @@
+"""Bad input gets a clear error naming the argument, from the fused ops and the references alike, and
+a direct call of a raw op with bad input raises instead of crashing the process."""
+
+import pytest
+import torch
+
+import dcvsm_ext
+from dcvsm_ext import reference
+
+IMPLS = [pytest.param(dcvsm_ext, id="ext"), pytest.param(reference, id="reference")]
+
+
+def feats(*shape, dtype=torch.float32, device="cpu"):
+    return torch.randn(*shape, dtype=torch.float64).to(dtype=dtype, device=device)
+
+
+L, R = feats(1, 8, 4, 6), feats(1, 8, 4, 6)
+
+# (op, args, error type, message fragment)
+VOLUME_ERRORS = [
+    ("gwc_volume", (feats(8, 4, 6), feats(8, 4, 6), 4, 2), ValueError, "left must be a 4-D tensor"),
+    ("gwc_volume", (L, feats(1, 8, 4, 7), 4, 2), ValueError, "left and right must have the same shape"),
+    ("gwc_volume", (L, R.double(), 4, 2), TypeError, "left and right must have the same dtype"),
+    ("gwc_volume", (L, R.to("meta"), 4, 2), ValueError, "left and right must be on the same device"),
+    ("gwc_volume", (L.to(torch.int32), R.to(torch.int32), 4, 2), TypeError, "left must be a floating tensor"),
+    ("gwc_volume", (L, R, 4, 3), ValueError, "num_groups (3) must divide the channel count C (8)"),
+    ("gwc_volume", (L, R, 4, 0), ValueError, "num_groups must be >= 1, got 0"),
+    ("gwc_volume", (L, R, 0, 2), ValueError, "max_disp must be >= 1, got 0"),
+    ("gwc_volume", (L, R, 4.0, 2), TypeError, "max_disp must be an int"),
+    ("gwc_volume", (L.numpy(), R, 4, 2), TypeError, "left must be a torch.Tensor"),
+    ("gwc_subtract_volume", (L, R, 4, 5), ValueError, "num_groups (5) must divide the channel count C (8)"),
+    ("gwc_subtract_volume", (L, feats(2, 8, 4, 6), 4, 2), ValueError, "left and right must have the same shape"),
+    ("gwc_subtract_volume", (L, R, -1, 2), ValueError, "max_disp must be >= 1, got -1"),
+    ("norm_correlation_volume", (L, R.double(), 4), TypeError, "left and right must have the same dtype"),
+    ("norm_correlation_volume", (L, feats(1, 8, 4), 4), ValueError, "right must be a 4-D tensor"),
+    ("norm_correlation_volume", (L, R, 0), ValueError, "max_disp must be >= 1"),
+    ("concat_volume", (L.long(), R.long(), 4), TypeError, "left must be a floating tensor"),
+    ("concat_volume", (L, feats(1, 4, 4, 6), 4), ValueError, "left and right must have the same shape"),
+    ("topk_regression", (feats(1, 5, 4, 6), 0), ValueError, "k must be >= 1, got 0"),
+    ("topk_regression", (feats(1, 5, 4, 6), 6), ValueError, "k (6) must be at most the number of disparities D (5)"),
+    ("topk_regression", (feats(5, 4, 6), 2), ValueError, "cost must be a 4-D tensor"),
+    ("topk_regression", (feats(1, 5, 4, 6).long(), 2), TypeError, "cost must be a floating tensor"),
+    ("context_upsample", (feats(1, 1, 3, 4), feats(1, 9, 12, 15)), ValueError, "weights must be [B, 9, 4h, 4w]"),
+    ("context_upsample", (feats(1, 1, 3, 4), feats(1, 8, 12, 16)), ValueError, "weights must be [B, 9, 4h, 4w]"),
+    ("context_upsample", (feats(1, 2, 3, 4), feats(1, 9, 12, 16)), ValueError, "disparity must be [B, 1, h, w]"),
+    ("context_upsample", (feats(1, 1, 3, 4), feats(1, 9, 12, 16).double()), TypeError, "same dtype"),
+    ("context_upsample", (feats(1, 1, 3, 4), feats(9, 12, 16)), ValueError, "weights must be a 4-D tensor"),
+]
+
+
+@pytest.mark.parametrize("impl", IMPLS)
+@pytest.mark.parametrize("op,args,error,message", VOLUME_ERRORS,
+                         ids=[f"{c[0]}-{c[3][:30]}" for c in VOLUME_ERRORS])
+def test_bad_input_is_rejected_with_a_clear_message(impl, op, args, error, message):
+    with pytest.raises(error) as info:
+        getattr(impl, op)(*args)
+    assert message in str(info.value)
+
+
+def test_max_disp_larger_than_width_is_valid():
+    for impl in (dcvsm_ext, reference):
+        assert impl.gwc_volume(L, R, 10, 2).shape == (1, 2, 10, 4, 6)
+
+
+RAW_ERRORS = [
+    ("gwc_volume", (L, R, 4, 3), "num_groups (3) must be >= 1 and divide C (8)"),
+    ("gwc_volume", (L, feats(1, 8, 4, 7), 4, 2), "left and right must have one shape"),
+    ("gwc_volume", (L, R, 0, 2), "max_disp must be >= 1"),
+    ("gwc_subtract_volume", (L.int(), R.int(), 4, 2), "left must be a floating tensor"),
+    ("norm_correlation_volume", (L, R.double(), 4), "inputs must have one dtype"),
+    ("concat_volume", (L, feats(1, 8, 4), 4), "right must be 4-D"),
+    ("topk_regression", (feats(1, 5, 4, 6), 7), "k must be in [1, D=5]"),
+    ("context_upsample", (feats(1, 1, 3, 4), feats(1, 9, 12, 15)), "weights must be [B, 9, 4h, 4w]"),
+    ("gwc_volume_backward", (feats(1, 2, 4, 4, 5), L, R, 4, 2), "grad_volume has shape"),
+    ("topk_regression_backward", (feats(1, 1, 4, 6), torch.full((1, 2, 4, 6), 9), feats(1, 2, 4, 6), 5),
+     "index 9 outside [0, 5)"),
+    ("context_upsample_backward", (feats(1, 12, 15), feats(1, 1, 3, 4), feats(1, 9, 12, 16)),
+     "grad_upsampled must be [B, 4h, 4w]"),
+]
+
+
+@pytest.mark.parametrize("op,args,message", RAW_ERRORS, ids=[f"{c[0]}-{c[2][:30]}" for c in RAW_ERRORS])
+def test_raw_ops_check_their_arguments(op, args, message):
+    with pytest.raises((ValueError, TypeError, RuntimeError)) as info:
+        getattr(torch.ops.dcvsm_ext, op)(*args)
+    assert message in str(info.value)
