@@ -61,17 +61,18 @@ at::Tensor normalize_backward(const at::Tensor& grad_normalized, const at::Tenso
     const scalar_t* norm = norms.const_data_ptr<scalar_t>();
     scalar_t* out = grad.mutable_data_ptr<scalar_t>();
     for_each_row(features, [&](int64_t b, int64_t y) {
-      std::vector<scalar_t> inv_norm(W), t(W, scalar_t(0));
+      // u = f / n by division, not by a reciprocal: for C = 1 it is then exactly +-1 and g - u t exactly 0.
+      const auto unit = [](scalar_t f, scalar_t n) { return n > scalar_t(0) ? f / n : scalar_t(0); };
+      std::vector<scalar_t> t(W, scalar_t(0));
       const scalar_t* __restrict__ n = norm + (b * H + y) * W;
-      for (int64_t x = 0; x < W; ++x) inv_norm[x] = n[x] > scalar_t(0) ? scalar_t(1) / n[x] : scalar_t(0);
       for (int64_t c = 0; c < C; ++c) {
         const int64_t offset = ((b * C + c) * H + y) * W;
-        for (int64_t x = 0; x < W; ++x) t[x] += gn[offset + x] * f[offset + x] * inv_norm[x];
+        for (int64_t x = 0; x < W; ++x) t[x] += gn[offset + x] * unit(f[offset + x], n[x]);
       }
       for (int64_t c = 0; c < C; ++c) {
         const int64_t offset = ((b * C + c) * H + y) * W;
         for (int64_t x = 0; x < W; ++x) {
-          const scalar_t den = n[x] + scalar_t(kEps), ut = f[offset + x] * inv_norm[x] * t[x];
+          const scalar_t den = n[x] + scalar_t(kEps), ut = unit(f[offset + x], n[x]) * t[x];
           out[offset + x] = ((gn[offset + x] - ut) + ut * scalar_t(kEps) / den) / den;
         }
       }
