@@ -21,7 +21,11 @@ if(DCVSM_CUDA)
 endif()
 
 find_package(Torch REQUIRED)
-find_package(Python3 REQUIRED COMPONENTS Development.Module)
+# Only Python.h is needed (for the module's init function); ask the interpreter where it is, which
+# also works for Pythons that FindPython's Development component does not recognise.
+find_package(Python3 REQUIRED COMPONENTS Interpreter)
+execute_process(COMMAND ${Python3_EXECUTABLE} -c "import sysconfig; print(sysconfig.get_paths()['include'])"
+                OUTPUT_VARIABLE PYTHON_INCLUDE_DIR OUTPUT_STRIP_TRAILING_WHITESPACE COMMAND_ERROR_IS_FATAL ANY)
 find_package(OpenMP REQUIRED)
 
 file(GLOB SOURCES CONFIGURE_DEPENDS csrc/*.cpp csrc/cpu/*.cpp)
@@ -35,4 +39,5 @@ message(STATUS "dcvsm_ext: CUDA kernels ${DCVSM_CUDA}")
 add_library(dcvsm_ext_C SHARED ${SOURCES})
 set_target_properties(dcvsm_ext_C PROPERTIES OUTPUT_NAME _C PREFIX "")
 target_compile_options(dcvsm_ext_C PRIVATE $<$<COMPILE_LANGUAGE:CXX>:-O3>)
-target_link_libraries(dcvsm_ext_C PRIVATE ${TORCH_LIBRARIES} Python3::Module OpenMP::OpenMP_CXX)
+target_include_directories(dcvsm_ext_C PRIVATE ${PYTHON_INCLUDE_DIR})
+target_link_libraries(dcvsm_ext_C PRIVATE ${TORCH_LIBRARIES} OpenMP::OpenMP_CXX)
