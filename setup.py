@@ -31,7 +31,8 @@ def extension():
     cuda = build_cuda()
     sources = sorted(glob.glob("csrc/*.cpp") + glob.glob("csrc/cpu/*.cpp"))
     # at::parallel_for is OpenMP in torch's CPU builds: without -fopenmp the extension's loops run serially.
-    cxx = ["-O3", "-fopenmp", "-std=c++17"]
+    # No FMA contraction: the volumes round like the reference loop, bit for bit (csrc/cpu/shifted_volume.h).
+    cxx = ["-O3", "-fopenmp", "-std=c++17", "-ffp-contract=off"]
     if not cuda:
         return CppExtension("dcvsm_ext._C", sources, extra_compile_args={"cxx": cxx}, extra_link_args=["-fopenmp"])
     nvcc = ["-O3", "-std=c++17", "-gencode=arch=compute_90,code=sm_90",
@@ -49,6 +50,6 @@ setup(
     ext_modules=[extension()],
     cmdclass={"build_ext": BuildExtension},
     python_requires=">=3.9",
-    install_requires=["torch>=2.4", "numpy"],
+    install_requires=["torch>=2.4", "numpy", "opencv-python-headless"],
     extras_require={"test": ["pytest", "pytest-benchmark", "hypothesis", "scikit-image"]},
 )

@@ -1,0 +1,207 @@
+"""Reading and writing checkpoints: ours (config + state dict) and the authors'.
+
+Ours: `{"format": "dcvsmnet", "version": 1, "config": {...}, "model": state_dict, ...extra}`; the
+file alone rebuilds the model. The authors': `{"model": state_dict, ...}` with keys prefixed
+"module." (DataParallel) and their module names, which differ by variant. Following timm's
+`checkpoint_filter_fn`, `authors_to_ours` renames their keys onto our module tree, then the load
+is strict: a checkpoint of another variant is refused with the variant it holds and the keys
+that differ, never half loaded.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+
+import torch
+
+from .backend import OpSet
+from .config import AUTHORS_PAIRS, VARIANTS, DCVSMNetConfig, get_variant
+from .io import atomic_output
+from .model import DCVSMNet
+
+FORMAT = "dcvsmnet"
+VERSION = 1
+
+# Their `BasicConv` creates a BatchNorm even with bn=False; the last transposed conv of each
+# hourglass never calls it. We build no such layer and drop its 2 x 2 parameters and buffers.
+_AUTHORS_DEAD = re.compile(r"^hourglass_[12]\.conv1_up\.bn\.")
+
+_HOURGLASS_RENAMES = [
+    (r"\.conv([123])\.", lambda m: f".down.{int(m[1]) - 1}."),
+    (r"\.conv([123])_up\.", lambda m: f".up.{3 - int(m[1])}."),
+    (r"\.agg_([01])\.", r".merge.\1."),
+    (r"\.coupling([123])\.", lambda m: f".coupling.{3 - int(m[1])}."),
+    (r"\.branch_1\.", ".lower."),
+    (r"\.branch_2\.", ".fuse."),
+]
+_TOP_RENAMES = [
+    (r"^feature_extraction\.firstconv\.", "features.stem."),
+    (r"^feature_extraction\.lastconv\.", "features.compress."),
+    (r"^feature_extraction\.", "features."),
+    (r"^hourglass_([12])\.", lambda m: f"branches.{int(m[1]) - 1}.hourglass."),
+    (r"^cat_agg\.", "cost_agg."),
+    # nn.Sequential(BasicConv, Conv2d, BatchNorm2d, ReLU) -> (ConvBnAct, ConvBnAct)
+    (r"^(stem_2|stem_4|spx_4)\.0\.", lambda m: f"context.{_CONTEXT[m[1]]}.0."),
+    (r"^(stem_2|stem_4|spx_4)\.1\.", lambda m: f"context.{_CONTEXT[m[1]]}.1.conv."),
+    (r"^(stem_2|stem_4|spx_4)\.2\.", lambda m: f"context.{_CONTEXT[m[1]]}.1.bn."),
+    (r"^spx_2\.conv1\.", "context.up_2."),
+    (r"^spx_2\.conv2\.", "context.fuse_2."),
+    (r"^spx\.0\.", "context.up_1."),
+]
+_CONTEXT = {"stem_2": "down_2", "stem_4": "down_4", "spx_4": "merge_4"}
+
+
+def _authors_branch_names(config: DCVSMNetConfig) -> tuple[tuple[str, str], tuple[str, str]]:
+    """(stem, agg) module names of the upper and lower branch in the authors' model of `config`."""
+    if config.cost_volumes == ("gwc", "norm_correlation"):
+        return ("group_stem", "agg_group"), ("corr_stem", "agg")
+    return ("v1_stem", "v1_agg"), ("v2_stem", "v2_agg")
+
+
+def authors_to_ours(state_dict: dict, config: DCVSMNetConfig) -> dict:
+    """The authors' state dict of variant `config` ("module." prefix optional) -> our key names.
+
+    Keys no rule renames keep their name, so a mismatch shows up in the strict comparison.
+    """
+    branch_renames = [
+        (rf"^{old}\.", f"branches.{i}.{new}.")
+        for i, names in enumerate(_authors_branch_names(config))
+        for old, new in zip(names, ("stem", "agg"))
+    ]
+    out = {}
+    for key, value in state_dict.items():
+        key = key.removeprefix("module.")
+        if _AUTHORS_DEAD.match(key):
+            continue
+        for pattern, repl in _TOP_RENAMES + branch_renames:
+            key, n = re.subn(pattern, repl, key)
+            if n:
+                break
+        if key.startswith("branches."):
+            for pattern, repl in _HOURGLASS_RENAMES:
+                key = re.sub(pattern, repl, key)
+        out[key] = value
+    return out
+
+
+def _expected(config: DCVSMNetConfig) -> dict[str, torch.Size]:
+    """Key -> shape of the state dict of `config`, built on the meta device (no memory, no init)."""
+    with torch.device("meta"):
+        model = DCVSMNet.from_config(config, ops="reference")
+    return {k: v.shape for k, v in model.state_dict().items()}
+
+
+def _differences(state_dict: dict, config: DCVSMNetConfig) -> str:
+    """'' when `state_dict` fits `config` exactly, else what is missing, unexpected or misshapen."""
+    expected = _expected(config)
+    missing = expected.keys() - state_dict.keys()
+    unexpected = state_dict.keys() - expected.keys()
+    shapes = sorted(f"{k} {tuple(state_dict[k].shape)} (expected {tuple(s)})"
+                    for k, s in expected.items() if k in state_dict and state_dict[k].shape != s)
+    everything = expected.keys() | state_dict.keys()
+    parts = [f"{label}: {text}" for label, text in (
+        ("missing keys", _summarize(missing, everything)), ("unexpected keys", _summarize(unexpected, everything)),
+        ("wrong shapes", ", ".join(shapes))) if text]
+    return "; ".join(parts)
+
+
+def _prefixes(key: str) -> list[str]:
+    parts = key.split(".")
+    return [".".join(parts[:n]) for n in range(1, len(parts) + 1)]
+
+
+def _summarize(keys: set[str], everything: set[str], most: int = 12) -> str:
+    """Keys shortened to the shortest prefix all of whose keys are listed: 'branches.1.*, stem.bn.bias'."""
+    counts: dict[str, int] = {}
+    for key in everything:
+        for prefix in _prefixes(key):
+            counts[prefix] = counts.get(prefix, 0) + 1
+    listed: dict[str, int] = {}
+    for key in keys:
+        for prefix in _prefixes(key):
+            listed[prefix] = listed.get(prefix, 0) + 1
+    items = sorted({next((p if p == key else p + ".*") for p in _prefixes(key) if listed[p] == counts[p])
+                    for key in keys})
+    return ", ".join(items[:most]) + (f" (+{len(items) - most} more)" if len(items) > most else "")
+
+
+def authors_variants(state_dict: dict) -> list[str]:
+    """The authors' variants whose model matches this (their-format) state dict exactly.
+
+    Their files cannot tell gwc_and_concat from gwc_subtract_and_concat (same names and shapes).
+    """
+    return [name for name in AUTHORS_PAIRS
+            if not _differences(authors_to_ours(state_dict, VARIANTS[name]), VARIANTS[name])]
+
+
+def save_checkpoint(model: DCVSMNet, path: str | os.PathLike, **extra) -> None:
+    """Write `model` (its config and state dict, plus `extra` entries such as the epoch) to `path`.
+
+    Atomic: written to a temporary file beside `path`, then renamed over it.
+    """
+    payload = {**extra, "format": FORMAT, "version": VERSION,
+               "config": model.config.to_dict(), "model": model.state_dict()}
+    with atomic_output(path) as f:
+        torch.save(payload, f)
+
+
+def _read(source) -> dict:
+    if isinstance(source, dict):
+        return source
+    try:
+        data = torch.load(source, map_location="cpu", weights_only=True)
+    except FileNotFoundError:
+        raise
+    except Exception as exc:
+        raise ValueError(f"cannot read checkpoint {os.fspath(source)!r}: {exc}") from exc
+    if not isinstance(data, dict):
+        raise ValueError(f"checkpoint {os.fspath(source)!r} holds a {type(data).__name__}, not a dict")
+    return data
+
+
+def load_checkpoint(source, variant: str | DCVSMNetConfig | None = None,
+                    ops: str | OpSet = "ext") -> DCVSMNet:
+    """Build the model a checkpoint holds and load its weights (strictly).
+
+    source: a path, or the already loaded dict. variant: the expected variant (a `VARIANTS` name or
+    a config). Our files store theirs, so it is optional (checked when given); the authors' files
+    do not, so without it the variant is inferred from the keys where that is unambiguous.
+    Floating tensors are cast to float32 (the authors' test vectors store float16).
+    Returns the model in eval mode.
+    """
+    data = _read(source)
+    if not isinstance(data.get("model"), dict):
+        raise ValueError("not a DCVSMNet checkpoint: expected a dict with a 'model' state dict")
+    state_dict = {k: v.float() if v.is_floating_point() else v for k, v in data["model"].items()}
+    wanted = None if variant is None else get_variant(variant)
+
+    if data.get("format") == FORMAT:
+        try:
+            held = DCVSMNetConfig.from_dict(data["config"])
+        except (KeyError, TypeError, ValueError) as exc:
+            raise ValueError(f"checkpoint has an invalid 'config' entry: {exc}") from exc
+        if wanted is not None and wanted != held:
+            raise ValueError(f"checkpoint holds variant {held.name!r}, not {wanted.name!r}: "
+                             f"{_differences(state_dict, wanted) or 'same keys, other config'}")
+        config = held
+    else:  # the authors' format
+        if wanted is None:
+            found = authors_variants(state_dict)
+            if len(found) != 1:
+                raise ValueError(
+                    "cannot tell the variant of this authors' checkpoint: it matches "
+                    f"{found or 'none of ' + str(list(AUTHORS_PAIRS))}; pass variant=..."
+                )
+            wanted = VARIANTS[found[0]]
+        config = wanted
+        state_dict = authors_to_ours(state_dict, config)
+
+    problems = _differences(state_dict, config)
+    if problems:
+        held = authors_variants(data["model"]) if data.get("format") != FORMAT else []
+        holds = f"it holds {' or '.join(held)}; " if held else ""
+        raise ValueError(f"checkpoint does not fit variant {config.name!r} ({holds}{problems})")
+    model = DCVSMNet.from_config(config, ops=ops)
+    model.load_state_dict(state_dict, strict=True)
+    return model.eval()

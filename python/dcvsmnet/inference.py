@@ -1,0 +1,72 @@
+"""`predict`: disparity for images of any size, normalised and padded as the authors' KITTI test does."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from .model import INPUT_STRIDE, DCVSMNet
+
+IMAGENET_MEAN = (0.485, 0.456, 0.406)
+IMAGENET_STD = (0.229, 0.224, 0.225)
+
+
+def _as_batch(name: str, image) -> tuple[torch.Tensor, bool]:
+    """uint8 [H, W, 3] / [B, H, W, 3], or floating [3, H, W] / [B, 3, H, W] in [0, 1]
+    -> (float32 Tensor[B, 3, H, W] in [0, 1], whether a batch dimension was given)."""
+    t = torch.from_numpy(np.ascontiguousarray(image)) if isinstance(image, np.ndarray) else image
+    if not isinstance(t, torch.Tensor):
+        raise ValueError(f"{name} must be a numpy array or a torch.Tensor, got {type(image).__name__}")
+    if t.dtype == torch.uint8:
+        if t.dim() not in (3, 4) or t.shape[-1] != 3:
+            raise ValueError(f"{name}: a uint8 image must be [H, W, 3] or [B, H, W, 3], got {tuple(t.shape)}")
+        batched = t.dim() == 4
+        t = t.reshape(-1, *t.shape[-3:]).permute(0, 3, 1, 2).contiguous().float().div(255)  # as ToTensor
+    elif t.is_floating_point():
+        if t.dim() not in (3, 4) or t.shape[-3] != 3:
+            raise ValueError(f"{name}: a floating image must be [3, H, W] or [B, 3, H, W], got {tuple(t.shape)}")
+        batched = t.dim() == 4
+        t = t.reshape(-1, *t.shape[-3:]).contiguous().float()
+    else:
+        raise ValueError(f"{name} must be uint8 (0..255) or floating (0..1), got {t.dtype}")
+    return t, batched
+
+
+def normalize(images: torch.Tensor) -> torch.Tensor:
+    """ImageNet normalisation, as the authors' transforms.Normalize. images: Tensor[B, 3, H, W] in [0, 1]."""
+    mean = images.new_tensor(IMAGENET_MEAN).view(1, 3, 1, 1)
+    std = images.new_tensor(IMAGENET_STD).view(1, 3, 1, 1)
+    return (images - mean) / std
+
+
+@torch.no_grad()
+def predict(model: DCVSMNet, left, right):
+    """Full-resolution disparity of a rectified stereo pair of any size.
+
+    left, right: uint8 arrays or tensors [H, W, 3] or [B, H, W, 3] (as images are read), or floating
+    tensors/arrays [3, H, W] or [B, 3, H, W] with values in [0, 1]. They are ImageNet-normalised,
+    zero-padded at the top and right to multiples of 32 (as the authors' KITTI test), run through
+    `model` in eval mode (its mode is restored after) and cropped back.
+    Returns [H, W] or [B, H, W] float32: a numpy array for numpy input, else a tensor on left's device.
+    """
+    lt, batched = _as_batch("left", left)
+    rt, _ = _as_batch("right", right)
+    if lt.shape != rt.shape:
+        raise ValueError(f"left and right must have the same shape, got {tuple(lt.shape)} and {tuple(rt.shape)}")
+    h, w = lt.shape[-2:]
+    pad_h, pad_w = -h % INPUT_STRIDE, -w % INPUT_STRIDE
+    param = next(model.parameters())
+    # Pad after normalising: the padding is 0 in network units, as in their KITTI loader.
+    lt, rt = (F.pad(normalize(t.to(param.device)), (0, pad_w, pad_h, 0)) for t in (lt, rt))
+    was_training = model.training
+    model.eval()
+    try:
+        disparity = model(lt.to(param.dtype), rt.to(param.dtype))
+    finally:
+        model.train(was_training)
+    disparity = disparity[:, pad_h:, :w]
+    disparity = disparity if batched else disparity[0]
+    if isinstance(left, np.ndarray):
+        return disparity.float().cpu().numpy()
+    return disparity.float().to(left.device)

@@ -1,0 +1,173 @@
+"""Reading and writing stereo images and disparity maps, each validated, each write atomic.
+
+Images: PNG, JPG, PPM/PGM and anything else OpenCV decodes -> uint8 [H, W, 3] RGB (grayscale is
+repeated to three channels). Disparities: PFM (float, both byte orders, one or three channels),
+KITTI 16-bit PNG (disparity x 256, 0 = invalid) and .npy. Every reader raises `UnreadableFileError`
+(a ValueError) naming the file when it is missing, truncated or not what it claims to be; every
+writer writes a temporary file beside the target and renames it, so a failed write never leaves a
+half-written output behind.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import pathlib
+import re
+import tempfile
+
+import numpy as np
+
+class UnreadableFileError(ValueError):
+    """A file that is missing, truncated or not in the format its name says."""
+
+
+@contextlib.contextmanager
+def atomic_output(path, mode: str = "wb"):
+    """Yields a file object on a temporary file beside `path`; renames it onto `path` on success and
+    removes it on failure."""
+    path = pathlib.Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, mode) as f:
+            yield f
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(tmp)
+        raise
+
+
+def _read_bytes(path) -> bytes:
+    path = pathlib.Path(path)
+    if not path.is_file():
+        raise UnreadableFileError(f"{path}: no such file")
+    try:
+        return path.read_bytes()
+    except OSError as error:
+        raise UnreadableFileError(f"{path}: cannot read ({error.strerror})") from error
+
+
+def read_image(path) -> np.ndarray:
+    """-> uint8 [H, W, 3] RGB. 16-bit images are scaled to 8 bits; an alpha channel is dropped."""
+    import cv2
+
+    data = _read_bytes(path)
+    image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED) if data else None
+    if image is None:
+        raise UnreadableFileError(f"{path}: not a readable image (corrupt, truncated or unknown format)")
+    if image.dtype == np.uint16:
+        image = (image // 257).astype(np.uint8)
+    if image.dtype != np.uint8:
+        raise UnreadableFileError(f"{path}: unsupported image dtype {image.dtype}")
+    if image.ndim == 2:
+        return np.repeat(image[:, :, None], 3, axis=2)
+    if image.shape[2] == 4:
+        image = image[:, :, :3]
+    return np.ascontiguousarray(image[:, :, ::-1])  # OpenCV decodes to BGR
+
+
+_PFM_HEADER = re.compile(rb"^(PF|Pf)\s+(\d+)\s+(\d+)\s+(\S+)\s")
+
+
+def read_pfm(path) -> np.ndarray:
+    """-> float32 [H, W] ('Pf') or [H, W, 3] ('PF'), top row first. A negative scale means little endian."""
+    data = _read_bytes(path)
+    match = _PFM_HEADER.match(data)
+    if not match:
+        raise UnreadableFileError(f"{path}: not a PFM file (expected 'PF' or 'Pf', width, height, scale)")
+    kind, width, height = match.group(1), int(match.group(2)), int(match.group(3))
+    try:
+        scale = float(match.group(4))
+    except ValueError:
+        raise UnreadableFileError(f"{path}: PFM scale {match.group(4)!r} is not a number") from None
+    if scale == 0 or width < 1 or height < 1:
+        raise UnreadableFileError(f"{path}: PFM header gives {width}x{height}, scale {scale}")
+    channels = 3 if kind == b"PF" else 1
+    count = width * height * channels
+    body = data[match.end():]
+    if len(body) < 4 * count:
+        raise UnreadableFileError(f"{path}: PFM truncated: {len(body)} bytes of data, expected {4 * count}")
+    values = np.frombuffer(body, "<f4" if scale < 0 else ">f4", count)
+    shape = (height, width, channels) if channels == 3 else (height, width)
+    return np.flipud(values.reshape(shape)).astype(np.float32)  # PFM stores the bottom row first
+
+
+def write_pfm(path, array: np.ndarray) -> None:
+    """array: float [H, W] or [H, W, 3]; written little endian, bottom row first."""
+    array = np.asarray(array, dtype=np.float32)
+    if array.ndim not in (2, 3) or (array.ndim == 3 and array.shape[2] != 3):
+        raise ValueError(f"write_pfm takes [H, W] or [H, W, 3], got shape {array.shape}")
+    kind = "PF" if array.ndim == 3 else "Pf"
+    header = f"{kind}\n{array.shape[1]} {array.shape[0]}\n-1.0\n".encode()
+    with atomic_output(path) as f:
+        f.write(header)
+        f.write(np.flipud(array).astype("<f4").tobytes())
+
+
+def read_kitti_disparity(path) -> np.ndarray:
+    """KITTI 16-bit PNG -> float32 [H, W] disparity; invalid pixels (stored as 0) are 0."""
+    import cv2
+
+    data = _read_bytes(path)
+    image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED) if data else None
+    if image is None:
+        raise UnreadableFileError(f"{path}: not a readable PNG")
+    if image.dtype != np.uint16 or image.ndim != 2:
+        raise UnreadableFileError(f"{path}: a KITTI disparity is a 16-bit one-channel PNG, got "
+                                  f"{image.dtype} with shape {image.shape}")
+    return image.astype(np.float32) / 256.0
+
+
+def write_kitti_disparity(path, disparity: np.ndarray) -> None:
+    """float [H, W] disparity -> 16-bit PNG of disparity x 256 (clipped to the format's range)."""
+    import cv2
+
+    disparity = np.asarray(disparity, dtype=np.float64)
+    if disparity.ndim != 2:
+        raise ValueError(f"write_kitti_disparity takes [H, W], got shape {disparity.shape}")
+    encoded = np.clip(np.round(np.nan_to_num(disparity, nan=0.0) * 256.0), 0, 65535).astype(np.uint16)
+    ok, png = cv2.imencode(".png", encoded)
+    if not ok:
+        raise ValueError(f"{path}: PNG encoding failed")
+    with atomic_output(path) as f:
+        f.write(png.tobytes())
+
+
+def read_npy(path) -> np.ndarray:
+    _read_bytes(path)  # the same errors as the other readers for a missing or unreadable file
+    try:
+        return np.load(path, allow_pickle=False)
+    except (ValueError, OSError, EOFError) as error:
+        raise UnreadableFileError(f"{path}: not a readable .npy file ({error})") from None
+
+
+def write_npy(path, array: np.ndarray) -> None:
+    with atomic_output(path) as f:
+        np.save(f, np.asarray(array), allow_pickle=False)
+
+
+DISPARITY_READERS = {".pfm": read_pfm, ".png": read_kitti_disparity, ".npy": read_npy}
+DISPARITY_WRITERS = {".pfm": write_pfm, ".png": write_kitti_disparity, ".npy": write_npy}
+
+
+def read_disparity(path) -> np.ndarray:
+    """By extension: .pfm, .png (KITTI 16-bit) or .npy -> float32 [H, W]."""
+    suffix = pathlib.Path(path).suffix.lower()
+    if suffix not in DISPARITY_READERS:
+        raise UnreadableFileError(f"{path}: unknown disparity format {suffix!r} (known: .pfm, .png, .npy)")
+    disparity = DISPARITY_READERS[suffix](path)
+    if disparity.ndim == 3:
+        disparity = disparity[:, :, 0]
+    return disparity.astype(np.float32)
+
+
+def write_disparity(path, disparity: np.ndarray) -> None:
+    """By extension: .pfm (float), .png (KITTI 16-bit, x 256) or .npy."""
+    suffix = pathlib.Path(path).suffix.lower()
+    if suffix not in DISPARITY_WRITERS:
+        raise ValueError(f"{path}: unknown disparity format {suffix!r} (known: .pfm, .png, .npy)")
+    DISPARITY_WRITERS[suffix](path, disparity)

@@ -1,0 +1,43 @@
+"""Evaluation metrics, as the authors compute them: per image over its valid pixels, then the
+mean over the images of the batch. Rates are fractions (0..1), not percent.
+
+est, gt: Tensor[B, H, W] (or [H, W]); mask: bool Tensor of the same shape, usually `valid_mask(gt)`.
+Images whose mask is empty are left out of the mean; NaN if all are.
+"""
+
+from __future__ import annotations
+
+import torch
+
+
+def valid_mask(gt: torch.Tensor, max_disp: int = 192) -> torch.Tensor:
+    """Pixels with a ground truth inside the range: 0 < gt < max_disp."""
+    return (gt > 0) & (gt < max_disp)
+
+
+@torch.no_grad()
+def _per_image_mean(est, gt, mask, error_fn) -> torch.Tensor:
+    if not (est.shape == gt.shape == mask.shape) or est.dim() not in (2, 3):
+        raise ValueError(f"est, gt and mask must share one [B, H, W] or [H, W] shape, got "
+                         f"{tuple(est.shape)}, {tuple(gt.shape)}, {tuple(mask.shape)}")
+    if mask.dtype != torch.bool:
+        raise ValueError(f"mask must be a bool tensor, got {mask.dtype}")
+    if est.dim() == 2:
+        est, gt, mask = est[None], gt[None], mask[None]
+    values = [error_fn(e[m], g[m]).float().mean() for e, g, m in zip(est, gt, mask) if m.any()]
+    return torch.stack(values).mean() if values else est.new_tensor(float("nan"))
+
+
+def end_point_error(est, gt, mask) -> torch.Tensor:
+    """EPE: mean absolute disparity error, in pixels."""
+    return _per_image_mean(est, gt, mask, lambda e, g: (e - g).abs())
+
+
+def d1_error(est, gt, mask) -> torch.Tensor:
+    """D1: fraction of pixels whose error exceeds both 3 px and 5 % of the ground truth."""
+    return _per_image_mean(est, gt, mask, lambda e, g: ((e - g).abs() > 3) & ((e - g).abs() / g.abs() > 0.05))
+
+
+def bad_pixel_rate(est, gt, mask, threshold: float) -> torch.Tensor:
+    """bad-threshold (bad-1, bad-2, bad-3 ...): fraction of pixels whose error exceeds `threshold` px."""
+    return _per_image_mean(est, gt, mask, lambda e, g: (e - g).abs() > threshold)

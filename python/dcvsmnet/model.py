@@ -1,0 +1,90 @@
+"""DCVSMNet: one model body for every variant (see `config.py`)."""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from .aggregation import CostBranch
+from .backend import OpSet, get_ops
+from .blocks import Conv3d, ConvBnAct
+from .config import DCVSMNetConfig
+from .features import FeatureExtractor
+from .head import ContextNet, regress
+
+INPUT_STRIDE = 32  # 4 (features) x 8 (the hourglass's three stride-2 stages)
+
+
+class DCVSMNet(nn.Module):
+    """Double Cost Volume Stereo Matching Network.
+
+    `DCVSMNet(cost_volumes=("gwc", "norm_correlation"), max_disp=192, coupling_scales=None, ops="ext")`;
+    `DCVSMNet.from_config(VARIANTS[name])` builds a named variant. `ops` picks the implementation of
+    the fused ops ("ext" or "reference"); it changes speed, not the network.
+
+    forward(left, right): normalised images Tensor[B, 3, H, W], H and W multiples of 32 ->
+      eval: disparity Tensor[B, H, W]; train: (full Tensor[B, H, W], quarter Tensor[B, H/4, W/4]),
+      both in full-resolution pixels. `dcvsmnet.predict` pads and normalises arbitrary images.
+    """
+
+    def __init__(self, cost_volumes=("gwc", "norm_correlation"), max_disp: int = 192,
+                 coupling_scales: int | None = None, ops: str | OpSet = "ext") -> None:
+        super().__init__()
+        self.config = DCVSMNetConfig(cost_volumes, max_disp, coupling_scales)
+        self.ops = get_ops(ops)
+        self.features = FeatureExtractor()
+        # Only the lower (second) branch couples in the upper branch's decoder scales.
+        self.branches = nn.ModuleList(
+            CostBranch(volume, self.config.coupling_scales if i == 1 else 0)
+            for i, volume in enumerate(self.config.cost_volumes)
+        )
+        self.cost_agg = ConvBnAct(1, 1, (1, 5, 5), dims=3)
+        self.context = ContextNet()
+        self.onednn = False
+
+    @classmethod
+    def from_config(cls, config: DCVSMNetConfig, ops: str | OpSet = "ext") -> "DCVSMNet":
+        return cls(config.cost_volumes, config.max_disp, config.coupling_scales, ops)
+
+    def forward(self, left: torch.Tensor, right: torch.Tensor):
+        _check_images(left, right)
+        if self.onednn and left.device.type == "cpu":  # oneDNN's 2-D convolutions prefer NHWC
+            left, right = (t.contiguous(memory_format=torch.channels_last) for t in (left, right))
+        features_left, features_right = self.features(left), self.features(right)
+        levels = self.config.max_disp // 4
+        cost, upper = None, None
+        for branch in self.branches:
+            branch_cost, upper = branch(self.ops, features_left, features_right, levels, upper)
+            cost = branch_cost if cost is None else cost + branch_cost
+        weights = self.context(left, features_left.compressed)
+        full, quarter = regress(self.ops, self.cost_agg(cost), weights)
+        return (full, quarter) if self.training else full
+
+    def use_onednn(self, enabled: bool = True) -> "DCVSMNet":
+        """CPU speed-up: every 3-D convolution on oneDNN, all convolutions in channels-last layouts.
+
+        About 1.5x faster at 384x1248, but float32 rounding differs from the authors' (see `Conv3d`).
+        """
+        self.onednn = enabled
+        for m in self.modules():
+            if isinstance(m, Conv3d):
+                m.onednn = enabled
+        return self
+
+    def extra_repr(self) -> str:
+        return f"variant={self.config.name!r}, ops={self.ops.name!r}"
+
+
+def _check_images(left: torch.Tensor, right: torch.Tensor) -> None:
+    for name, image in (("left", left), ("right", right)):
+        if not isinstance(image, torch.Tensor) or image.dim() != 4 or image.shape[1] != 3:
+            shape = tuple(image.shape) if isinstance(image, torch.Tensor) else type(image).__name__
+            raise ValueError(f"{name} must be a Tensor[B, 3, H, W], got {shape}")
+    if left.shape != right.shape:
+        raise ValueError(f"left and right must have the same shape, got {tuple(left.shape)} and {tuple(right.shape)}")
+    h, w = left.shape[-2:]
+    if h % INPUT_STRIDE or w % INPUT_STRIDE:
+        raise ValueError(
+            f"image height and width must be multiples of {INPUT_STRIDE}, got {h}x{w} "
+            "(dcvsmnet.predict pads any size)"
+        )

@@ -1,0 +1,111 @@
+"""predict: normalisation, top/right padding to multiples of 32, cropping back, any size and batch."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from skimage import data
+
+from dcvsmnet import DCVSMNet, end_point_error, load_checkpoint, predict, valid_mask
+
+MEAN = torch.tensor([0.485, 0.456, 0.406]).view(1, 3, 1, 1)
+STD = torch.tensor([0.229, 0.224, 0.225]).view(1, 3, 1, 1)
+
+
+def _ops() -> str:
+    try:
+        DCVSMNet(ops="ext")
+    except ImportError:
+        return "reference"
+    return "ext"
+
+
+@pytest.fixture(scope="module")
+def model(upstream):
+    """The authors' checkpoint (random weights) from tests/data, via tests/conftest.py."""
+    return load_checkpoint(upstream["checkpoint"], ops=_ops())
+
+
+def _pair(batch: int, h: int, w: int, seed: int = 0):
+    rng = np.random.default_rng(seed)
+    return tuple(rng.integers(0, 256, (batch, h, w, 3), dtype=np.uint8) for _ in range(2))
+
+
+def _by_hand(model, left: np.ndarray, right: np.ndarray) -> torch.Tensor:
+    """The authors' KITTI test path written out: ToTensor, Normalize, zeros on top and right, crop."""
+    b, h, w, _ = left.shape
+    hp, wp = -(-h // 32) * 32, -(-w // 32) * 32
+    canvases = []
+    for image in (left, right):
+        x = (torch.from_numpy(image).permute(0, 3, 1, 2).float() / 255 - MEAN) / STD
+        canvas = torch.zeros(b, 3, hp, wp)
+        canvas[:, :, hp - h:, :w] = x
+        canvases.append(canvas)
+    with torch.no_grad():
+        return model.eval()(*canvases)[:, hp - h:, :w]
+
+
+def test_motorcycle_pair_full_size(model):
+    left, right, gt = data.stereo_motorcycle()  # 500 x 741: padded to 512 x 768 inside
+    disparity = predict(model, left, right)
+    assert isinstance(disparity, np.ndarray) and disparity.dtype == np.float32
+    assert disparity.shape == (500, 741) == gt.shape
+    assert np.isfinite(disparity).all() and 0 <= disparity.min() and disparity.max() <= model.config.max_disp
+    gt = torch.from_numpy(gt)  # inf where unknown: outside the valid mask
+    epe = end_point_error(torch.from_numpy(disparity), gt, valid_mask(gt))
+    assert torch.isfinite(epe)  # random weights: the value means nothing, only that it is computed
+
+
+def test_predict_matches_the_padding_written_out(model):
+    left, right = _pair(2, 40, 70)
+    expected = _by_hand(model, left, right)
+    got = predict(model, torch.from_numpy(left), torch.from_numpy(right))
+    assert isinstance(got, torch.Tensor) and got.shape == (2, 40, 70)
+    assert torch.equal(got, expected)
+
+
+def test_single_image_and_float_input_agree_with_a_batch_of_one(model):
+    left, right = _pair(2, 33, 64, seed=1)
+    assert predict(model, left, right).shape == (2, 33, 64)
+    single = predict(model, left[1], right[1])
+    assert single.shape == (33, 64)
+    np.testing.assert_array_equal(single, predict(model, left[1:], right[1:])[0])
+    as_float = predict(model, torch.from_numpy(left[1]).permute(2, 0, 1) / 255.0,
+                       torch.from_numpy(right[1]).permute(2, 0, 1) / 255.0)
+    np.testing.assert_array_equal(as_float.numpy(), single)
+
+
+def test_exact_multiple_of_32_is_not_padded(model):
+    left, right = _pair(1, 32, 64, seed=2)
+    with torch.no_grad():
+        left_t, right_t = ((torch.from_numpy(x).permute(0, 3, 1, 2).contiguous() / 255 - MEAN) / STD
+                           for x in (left, right))
+        direct = model.eval()(left_t, right_t)
+    assert torch.equal(torch.from_numpy(predict(model, left, right)), direct)
+
+
+def test_predict_restores_train_mode(model):
+    left, right = _pair(1, 32, 32, seed=3)
+    model.train()
+    try:
+        out = predict(model, left[0], right[0])
+        assert model.training and out.shape == (32, 32)
+    finally:
+        model.eval()
+
+
+@pytest.mark.parametrize(
+    "left, right, match",
+    [
+        (np.zeros((32, 64), np.uint8), np.zeros((32, 64), np.uint8), r"uint8 image must be \[H, W, 3\]"),
+        (np.zeros((32, 64, 4), np.uint8), np.zeros((32, 64, 4), np.uint8), r"uint8 image must be"),
+        (np.zeros((32, 64, 3), np.uint8), np.zeros((32, 48, 3), np.uint8), "same shape"),
+        (torch.zeros(32, 64, 3), torch.zeros(32, 64, 3), r"floating image must be \[3, H, W\]"),
+        (np.zeros((32, 64, 3), np.int32), np.zeros((32, 64, 3), np.int32), "uint8 .* or floating"),
+        ([[0]], [[0]], "numpy array or a torch.Tensor"),
+    ],
+)
+def test_predict_rejects_bad_images(model, left, right, match):
+    with pytest.raises(ValueError, match=match):
+        predict(model, left, right)

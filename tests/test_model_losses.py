@@ -1,0 +1,83 @@
+"""The training loss (Eq. 4) and the evaluation metrics, against values worked out by hand."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from dcvsmnet import bad_pixel_rate, d1_error, disparity_loss, end_point_error, valid_mask
+from dcvsmnet.losses import quarter_ground_truth
+
+
+def _smooth_l1(diff):
+    d = abs(diff)
+    return 0.5 * d * d if d < 1 else d - 0.5
+
+
+def test_loss_weights_and_valid_pixels():
+    gt = torch.zeros(1, 4, 8)
+    gt[0, 0, 0], gt[0, 0, 4], gt[0, 1, 1], gt[0, 2, 2] = 10.0, 20.0, 30.0, 200.0  # 200 >= max_disp: invalid
+    full = torch.full((1, 4, 8), 5.0)
+    full[0, 0, 0], full[0, 0, 4], full[0, 1, 1] = 10.5, 17.0, 30.0  # errors 0.5, 3, 0 on the valid pixels
+    quarter = torch.tensor([[[9.0, 22.0]]])  # quarter gt = gt[::4, ::4] = [[10, 20]]: errors 1, 2
+    expected = 1.0 * (_smooth_l1(0.5) + _smooth_l1(3) + _smooth_l1(0)) / 3 + 0.3 * (_smooth_l1(1) + _smooth_l1(2)) / 2
+    loss = disparity_loss(full, quarter, gt, max_disp=192)
+    assert loss.item() == pytest.approx(expected, rel=1e-6)
+    # an explicit quarter ground truth replaces the subsampled one
+    loss = disparity_loss(full, quarter, gt, gt_quarter=torch.tensor([[[9.0, 0.0]]]), max_disp=192)
+    assert loss.item() == pytest.approx(1.0 * (0.125 + 2.5 + 0) / 3, rel=1e-6)
+
+
+def test_loss_without_valid_pixels_is_zero_with_a_graph():
+    full = torch.ones(1, 4, 4, requires_grad=True)
+    quarter = torch.ones(1, 1, 1, requires_grad=True)
+    loss = disparity_loss(full, quarter, torch.zeros(1, 4, 4))
+    assert loss.item() == 0.0
+    loss.backward()
+    assert full.grad is not None and torch.all(full.grad == 0)
+
+
+def test_loss_rejects_mismatched_shapes():
+    with pytest.raises(ValueError, match="quarter"):
+        disparity_loss(torch.ones(1, 8, 8), torch.ones(1, 4, 4), torch.ones(1, 8, 8))
+
+
+def test_quarter_ground_truth_is_cv2_nearest_resize():
+    cv2 = pytest.importorskip("cv2")  # opencv is what the authors' loaders use; not a dependency of ours
+    gt = np.random.default_rng(0).uniform(0, 100, (48, 80)).astype(np.float32)
+    expected = cv2.resize(gt, (80 // 4, 48 // 4), interpolation=cv2.INTER_NEAREST)  # the authors' loaders
+    np.testing.assert_array_equal(quarter_ground_truth(torch.from_numpy(gt)).numpy(), expected)
+
+
+def test_valid_mask():
+    gt = torch.tensor([[0.0, 0.5, 191.9], [192.0, float("inf"), -1.0]])
+    assert valid_mask(gt).tolist() == [[False, True, True], [False, False, False]]
+    assert valid_mask(gt, max_disp=256).tolist() == [[False, True, True], [True, False, False]]
+
+
+def test_metrics_by_hand_per_image_then_mean():
+    # image 0: errors 0.5, 4 (4 > 3 and 4/10 > 5 %), 1.5 ; image 1: one valid pixel with error 4 on gt 100
+    gt = torch.tensor([[[10.0, 10.0, 10.0, 0.0]], [[100.0, 0.0, 0.0, 0.0]]])
+    est = torch.tensor([[[10.5, 14.0, 8.5, 50.0]], [[104.0, 7.0, 7.0, 7.0]]])
+    mask = valid_mask(gt)
+    assert end_point_error(est, gt, mask).item() == pytest.approx(((0.5 + 4 + 1.5) / 3 + 4) / 2)
+    assert d1_error(est, gt, mask).item() == pytest.approx((1 / 3 + 0) / 2)  # 4 px on 100 is 4 %: not D1
+    assert bad_pixel_rate(est, gt, mask, 1.0).item() == pytest.approx((2 / 3 + 1) / 2)
+    assert bad_pixel_rate(est, gt, mask, 2.0).item() == pytest.approx((1 / 3 + 1) / 2)
+    assert bad_pixel_rate(est, gt, mask, 3.0).item() == pytest.approx((1 / 3 + 1) / 2)
+    assert end_point_error(est[0], gt[0], mask[0]).item() == pytest.approx(2.0)  # [H, W] input
+
+
+def test_metrics_skip_images_without_valid_pixels():
+    gt = torch.tensor([[[10.0, 10.0]], [[0.0, 0.0]]])
+    est = torch.tensor([[[11.0, 13.0]], [[50.0, 50.0]]])
+    assert end_point_error(est, gt, valid_mask(gt)).item() == pytest.approx(2.0)
+    assert torch.isnan(end_point_error(est, torch.zeros_like(gt), valid_mask(torch.zeros_like(gt))))
+
+
+def test_metrics_reject_bad_arguments():
+    with pytest.raises(ValueError, match="share one"):
+        end_point_error(torch.ones(1, 4, 4), torch.ones(1, 4, 5), torch.ones(1, 4, 4, dtype=torch.bool))
+    with pytest.raises(ValueError, match="bool"):
+        d1_error(torch.ones(1, 4, 4), torch.ones(1, 4, 4), torch.ones(1, 4, 4))
