@@ -17,7 +17,8 @@ endif()
 
 if(DCVSM_CUDA)
   enable_language(CUDA)
-  set(CMAKE_CUDA_ARCHITECTURES 90)
+  set(CMAKE_CUDA_ARCHITECTURES "90-real;90-virtual")  # sm_90 (H100/H200) plus PTX
+  set(CMAKE_CUDA_STANDARD 17)
 endif()
 
 find_package(Torch REQUIRED)
@@ -38,6 +39,9 @@ message(STATUS "dcvsm_ext: CUDA kernels ${DCVSM_CUDA}")
 # Named _C like the Python extension, so `torch.ops.load_library` can load either.
 add_library(dcvsm_ext_C SHARED ${SOURCES})
 set_target_properties(dcvsm_ext_C PROPERTIES OUTPUT_NAME _C PREFIX "")
-target_compile_options(dcvsm_ext_C PRIVATE $<$<COMPILE_LANGUAGE:CXX>:-O3>)
+# No FMA contraction: the volumes round like the reference loop, bit for bit (csrc/cpu/shifted_volume.h).
+target_compile_options(dcvsm_ext_C PRIVATE $<$<COMPILE_LANGUAGE:CXX>:-O3 -ffp-contract=off>
+  $<$<COMPILE_LANGUAGE:CUDA>:-O3 --expt-relaxed-constexpr -D__CUDA_NO_HALF_OPERATORS__ -D__CUDA_NO_HALF_CONVERSIONS__
+  -D__CUDA_NO_BFLOAT16_CONVERSIONS__ -D__CUDA_NO_HALF2_OPERATORS__>)
 target_include_directories(dcvsm_ext_C PRIVATE ${PYTHON_INCLUDE_DIR})
 target_link_libraries(dcvsm_ext_C PRIVATE ${TORCH_LIBRARIES} OpenMP::OpenMP_CXX)

@@ -193,6 +193,9 @@ def test_topk_regression_prefers_smaller_disparity_at_ties():
     cost = torch.zeros(1, 4, 1, 1, dtype=torch.float64)
     cost[0, [1, 3], 0, 0] = 1.0  # two equal maxima: k=1 takes the first
     assert dcvsm_ext.topk_regression(cost, k=1).item() == 1.0
+    # A displaced cost moving down a rank keeps disparity order among equals: [0, 0, 1] -> 2, 0, 1.
+    _, indices, _ = torch.ops.dcvsm_ext.topk_regression(torch.tensor([0.0, 0.0, 1.0]).view(1, 3, 1, 1), 3)
+    assert indices.flatten().tolist() == [2, 0, 1]
 
 
 def test_empty_batch():

@@ -45,7 +45,8 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> topk_regression(const at::Tensor&
             scalar_t* __restrict__ bv = best.data() + j * W;
             int64_t* __restrict__ bi = best_idx.data() + j * W;
             for (int64_t x = 0; x < W; ++x) {
-              const bool take = carry[x] > bv[x];
+              // Equal costs keep disparity order, also when a displaced cost moves down a rank.
+              const bool take = carry[x] > bv[x] || (carry[x] == bv[x] && carry_idx[x] < bi[x]);
               const scalar_t v = bv[x];
               const int64_t i = bi[x];
               bv[x] = take ? carry[x] : v;
