@@ -8,7 +8,7 @@ namespace {
 
 at::Tensor gwc_subtract_volume(const at::Tensor& left, const at::Tensor& right, int64_t max_disp,
                                int64_t num_groups) {
-  return cpu::shifted_volume_forward("gwc_subtract_volume", left, right, max_disp, num_groups, /*mean=*/false, 1.0,
+  return cpu::shifted_volume_forward("gwc_subtract_volume", left, right, max_disp, num_groups, /*mean=*/false,
                                      [](auto l, auto r) { return (l - r) * (l - r); });
 }
 

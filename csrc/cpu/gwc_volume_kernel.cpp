@@ -7,7 +7,7 @@ namespace dcvsm_ext {
 namespace {
 
 at::Tensor gwc_volume(const at::Tensor& left, const at::Tensor& right, int64_t max_disp, int64_t num_groups) {
-  return cpu::shifted_volume_forward("gwc_volume", left, right, max_disp, num_groups, /*mean=*/true, 1.0,
+  return cpu::shifted_volume_forward("gwc_volume", left, right, max_disp, num_groups, /*mean=*/true,
                                      cpu::product_cost);
 }
 

@@ -1,9 +1,7 @@
 // Norm correlation volume on the CPU. Each feature vector is divided by its L2 norm plus 1e-5 once
 // (not once per disparity, as the loop formulation does); the volume is then the mean over channels
-// of the product of the normalised vectors, the gwc loop with one group.
+// of the product of the normalised vectors: the gwc loop with one group.
 #include <torch/library.h>
-
-#include <cmath>
 
 #include "shifted_volume.h"
 
@@ -12,7 +10,7 @@ namespace {
 
 constexpr double kEps = 1e-5;
 
-// Calls fn(b, y, row_offset) for each (batch, row) in parallel; row_offset points at channel 0.
+// Calls fn(b, y) for each (batch, row) in parallel.
 template <typename Fn>
 void for_each_row(const at::Tensor& t, Fn fn) {
   const int64_t H = t.size(2);
@@ -21,30 +19,12 @@ void for_each_row(const at::Tensor& t, Fn fn) {
   });
 }
 
-// Returns features / (||features||_2 over channels + eps) and the norms ||features||_2 [B, 1, H, W].
+// Returns features / (||features||_2 over channels + eps) and the norms [B, 1, H, W]. One pass of
+// torch's own norm and division: the same roundings as the reference, so the volume matches it bit
+// for bit (see shifted_volume.h); it is a small part of the op's time.
 std::tuple<at::Tensor, at::Tensor> normalize(const at::Tensor& features) {
-  const int64_t C = features.size(1), H = features.size(2), W = features.size(3);
-  auto normalized = at::empty_like(features);
-  auto norms = at::empty({features.size(0), 1, H, W}, features.options());
-  AT_DISPATCH_FLOATING_TYPES(features.scalar_type(), "normalize", [&] {
-    const scalar_t* in = features.const_data_ptr<scalar_t>();
-    scalar_t* out = normalized.mutable_data_ptr<scalar_t>();
-    scalar_t* norm = norms.mutable_data_ptr<scalar_t>();
-    for_each_row(features, [&](int64_t b, int64_t y) {
-      scalar_t* __restrict__ n = norm + (b * H + y) * W;
-      std::fill(n, n + W, scalar_t(0));
-      for (int64_t c = 0; c < C; ++c) {
-        const scalar_t* __restrict__ f = in + ((b * C + c) * H + y) * W;
-        for (int64_t x = 0; x < W; ++x) n[x] += f[x] * f[x];
-      }
-      for (int64_t x = 0; x < W; ++x) n[x] = std::sqrt(n[x]);
-      for (int64_t c = 0; c < C; ++c) {
-        const int64_t offset = ((b * C + c) * H + y) * W;
-        for (int64_t x = 0; x < W; ++x) out[offset + x] = in[offset + x] / (n[x] + scalar_t(kEps));
-      }
-    });
-  });
-  return {normalized, norms};
+  auto norms = at::linalg_vector_norm(features, 2, {1}, /*keepdim=*/true);
+  return {features / (norms + kEps), norms};
 }
 
 // The gradient through f / (||f|| + eps), given the gradient g of the normalised features. With
@@ -85,7 +65,7 @@ at::Tensor norm_correlation_volume(const at::Tensor& left_in, const at::Tensor& 
   check_feature_pair("norm_correlation_volume", left_in, right_in, max_disp, 1);
   const auto left = std::get<0>(normalize(left_in.contiguous()));
   const auto right = std::get<0>(normalize(right_in.contiguous()));
-  return cpu::shifted_volume_forward("norm_correlation_volume", left, right, max_disp, 1, /*mean=*/true, 1.0,
+  return cpu::shifted_volume_forward("norm_correlation_volume", left, right, max_disp, 1, /*mean=*/true,
                                      cpu::product_cost);
 }
 

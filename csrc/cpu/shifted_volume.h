@@ -36,7 +36,7 @@ constexpr int64_t kDisp = 4, kWidth = 16;
 template <typename scalar_t, typename Cost>
 DCVSM_SIMD_CLONES void volume_row_block(const scalar_t* __restrict__ left, const scalar_t* __restrict__ right,
                                         int64_t channel_stride, int64_t channels, int64_t width, int64_t d0,
-                                        int64_t row_stride, scalar_t* __restrict__ out, scalar_t scale, Cost cost) {
+                                        int64_t row_stride, scalar_t* __restrict__ out, scalar_t divisor, Cost cost) {
   int64_t x = d0 + kDisp - 1;
   for (; x + kWidth <= width; x += kWidth) {
     scalar_t acc[kDisp][kWidth] = {};
@@ -49,22 +49,25 @@ DCVSM_SIMD_CLONES void volume_row_block(const scalar_t* __restrict__ left, const
       }
     }
     for (int64_t k = 0; k < kDisp; ++k)
-      for (int64_t j = 0; j < kWidth; ++j) out[k * row_stride + x + j] = acc[k][j] * scale;
+      for (int64_t j = 0; j < kWidth; ++j) out[k * row_stride + x + j] = acc[k][j] / divisor;
   }
   for (; x < width; ++x) {
     for (int64_t k = 0; k < kDisp; ++k) {
       scalar_t acc = 0;
       for (int64_t c = 0; c < channels; ++c)
         acc += cost(left[c * channel_stride + x], right[c * channel_stride + x - d0 - k]);
-      out[k * row_stride + x] = acc * scale;
+      out[k * row_stride + x] = acc / divisor;
     }
   }
 }
 
-// cost(l, r) -> contribution of one channel.
+// cost(l, r) -> contribution of one channel; each sum is divided by `divisor`. The sums run over the
+// channels in order, one rounding per product and per addition (the build turns off FMA contraction),
+// and end in a division, as torch's mean does: the result is bit-identical to the reference loop in
+// float32 too, which the authors' random-weight checkpoint, near top-k ties, needs.
 template <typename scalar_t, typename Cost>
 void shifted_volume_forward_loop(const scalar_t* left, const scalar_t* right, scalar_t* volume, const Shape& s,
-                                 scalar_t scale, Cost cost) {
+                                 scalar_t divisor, Cost cost) {
   const int64_t H = s.height, W = s.width, D = s.disparities, G = s.groups, cpg = s.per_group(), plane = H * W;
   at::parallel_for(0, s.rows(), 1, [&](int64_t begin, int64_t end) {
     for (int64_t task = begin; task < end; ++task) {
@@ -82,11 +85,11 @@ void shifted_volume_forward_loop(const scalar_t* left, const scalar_t* right, sc
         for (int64_t x = d; x < std::min(done_from, W); ++x) {
           scalar_t acc = 0;
           for (int64_t c = 0; c < cpg; ++c) acc += cost(l[c * plane + x], r[c * plane + x - d]);
-          out[x] = acc * scale;
+          out[x] = acc / divisor;
         }
       }
       for (int64_t d0 = 0; d0 + kDisp <= D; d0 += kDisp)
-        volume_row_block(l, r, plane, cpg, W, d0, plane, out_row + d0 * plane, scale, cost);
+        volume_row_block(l, r, plane, cpg, W, d0, plane, out_row + d0 * plane, divisor, cost);
     }
   });
 }
@@ -136,19 +139,19 @@ const auto product_grad = [](auto g, auto l, auto r, auto& gl, auto& gr) {
 };
 
 // The op around the loop: checks, contiguous inputs, a fresh output, the dtype dispatch. `cost` is a
-// generic lambda (l, r) -> value. Each summed element is multiplied by `factor`, and divided by the
-// channels per group where `mean` is set.
+// generic lambda (l, r) -> value; the sums over a group's channels are divided by the channel count
+// where `mean` is set.
 template <typename Cost>
 at::Tensor shifted_volume_forward(const char* op, const at::Tensor& left_in, const at::Tensor& right_in,
-                                  int64_t max_disp, int64_t num_groups, bool mean, double factor, Cost cost) {
+                                  int64_t max_disp, int64_t num_groups, bool mean, Cost cost) {
   check_feature_pair(op, left_in, right_in, max_disp, num_groups);
   const auto left = left_in.contiguous(), right = right_in.contiguous();
   const auto s = shape_of(left, max_disp, num_groups);
-  const double scale = mean && s.per_group() > 0 ? factor / s.per_group() : factor;
+  const double divisor = mean ? static_cast<double>(std::max<int64_t>(s.per_group(), 1)) : 1.0;
   auto volume = empty_output({s.batch, num_groups, max_disp, s.height, s.width}, left.options());
   AT_DISPATCH_FLOATING_TYPES(left.scalar_type(), "shifted_volume", [&] {
     shifted_volume_forward_loop<scalar_t>(left.const_data_ptr<scalar_t>(), right.const_data_ptr<scalar_t>(),
-                                          volume.mutable_data_ptr<scalar_t>(), s, static_cast<scalar_t>(scale), cost);
+                                          volume.mutable_data_ptr<scalar_t>(), s, static_cast<scalar_t>(divisor), cost);
   });
   return volume;
 }
