@@ -45,7 +45,7 @@ def test_forward_eval_384x1248(benchmark, device, impl, conv3d):
     if conv3d == "onednn" and device != "cpu":
         pytest.skip("oneDNN convolutions are a CPU option")
     get_ops(impl)  # fails clearly if the extension is not built
-    benchmark.group = f"DCVSMNet forward eval {SHAPE[2]}x{SHAPE[3]} {device}"
+    benchmark.group = f"DCVSMNet forward eval {SHAPE[2]}x{SHAPE[3]} {device} conv3d={conv3d}"
     benchmark.extra_info.update(impl=impl, conv3d=conv3d, threads=torch.get_num_threads())
     model = _model(impl, device).use_onednn(conv3d == "onednn")
     images = _images(device)
