@@ -48,6 +48,7 @@ setup(
     packages=["dcvsm_ext"] + find_packages("python"),
     package_dir={"dcvsm_ext": "dcvsm_ext", "": "python"},
     ext_modules=[extension()],
+    entry_points={"console_scripts": ["dcvsm = dcvsmnet.cli:main"]},
     cmdclass={"build_ext": BuildExtension},
     python_requires=">=3.9",
     install_requires=["torch>=2.4", "numpy", "opencv-python-headless"],

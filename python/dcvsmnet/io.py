@@ -30,6 +30,7 @@ def atomic_output(path, mode: str = "wb"):
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
+        os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes 0600; give the file the usual permissions
         with os.fdopen(fd, mode) as f:
             yield f
             f.flush()
@@ -39,6 +40,20 @@ def atomic_output(path, mode: str = "wb"):
         with contextlib.suppress(FileNotFoundError):
             os.unlink(tmp)
         raise
+
+
+def _cv2():
+    """OpenCV, with its own warnings off: our readers raise one clear error instead."""
+    import cv2
+
+    cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_SILENT)
+    return cv2
+
+
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
 
 
 def _read_bytes(path) -> bytes:
@@ -53,8 +68,7 @@ def _read_bytes(path) -> bytes:
 
 def read_image(path) -> np.ndarray:
     """-> uint8 [H, W, 3] RGB. 16-bit images are scaled to 8 bits; an alpha channel is dropped."""
-    import cv2
-
+    cv2 = _cv2()
     data = _read_bytes(path)
     image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED) if data else None
     if image is None:
@@ -110,8 +124,7 @@ def write_pfm(path, array: np.ndarray) -> None:
 
 def read_kitti_disparity(path) -> np.ndarray:
     """KITTI 16-bit PNG -> float32 [H, W] disparity; invalid pixels (stored as 0) are 0."""
-    import cv2
-
+    cv2 = _cv2()
     data = _read_bytes(path)
     image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED) if data else None
     if image is None:

@@ -1,0 +1,138 @@
+"""The `dcvsm` command: help, demo, infer on files and folders, and one-line errors with exit status 2."""
+
+import pathlib
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+from dcvsmnet import io
+from dcvsmnet.cli import main
+
+# A small random-weight network keeps these fast: 64 disparities.
+FAST = ["--max-disp", "64"]
+
+
+def write_pair(folder, height=64, width=96, seed=0):
+    """left.png and right.png in folder (the right view shifted by 3 px) -> their paths."""
+    import cv2
+
+    left = np.random.default_rng(seed).integers(0, 255, (height, width, 3), dtype=np.uint8)
+    folder.mkdir(parents=True, exist_ok=True)
+    cv2.imwrite(str(folder / "left.png"), left)
+    cv2.imwrite(str(folder / "right.png"), np.roll(left, -3, axis=1))
+    return folder / "left.png", folder / "right.png"
+
+
+def run(argv, capsys):
+    code = main(argv)
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+@pytest.mark.parametrize("argv", [["--help"], ["demo", "--help"], ["infer", "--help"]])
+def test_help(argv, capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        main(argv)
+    assert exit_info.value.code == 0
+    out = capsys.readouterr().out
+    assert "usage: dcvsm" in out
+    if argv[0] == "infer":
+        assert "--checkpoint" in out and "--color" in out and "--batch-size" in out
+
+
+def test_module_entry_point_runs_and_reports_errors_in_one_line(tmp_path):
+    result = subprocess.run([sys.executable, "-m", "dcvsmnet", "infer", str(tmp_path / "missing.png"),
+                             str(tmp_path / "missing2.png"), "-o", str(tmp_path / "out.pfm")],
+                            capture_output=True, text=True, timeout=120)
+    assert result.returncode == 2
+    assert result.stderr.strip().splitlines() == [f"dcvsm: error: {tmp_path / 'missing.png'}: no such file"]
+
+
+def test_demo_writes_the_picture_and_prints_metrics(tmp_path, capsys):
+    code, out, err = run(["demo", "-o", str(tmp_path)] + FAST, capsys)
+    assert code == 0, err
+    assert "no pretrained weights are shipped yet" in err
+    for name in ("EPE", "bad-1.0", "bad-2.0", "bad-3.0", "D1"):
+        assert name in out
+    picture = io.read_image(tmp_path / "dcvsm_demo.png")
+    assert picture.shape == (1000, 1482, 3)  # 2 x 2 panels of 500 x 741
+    code, _, err = run(["demo", "-o", str(tmp_path)] + FAST, capsys)
+    assert code == 2 and "exists (use --overwrite" in err
+
+
+@pytest.mark.parametrize("suffix", [".pfm", ".png", ".npy"])
+def test_infer_one_pair_each_format(tmp_path, capsys, suffix):
+    left, right = write_pair(tmp_path / "l")
+    out = tmp_path / f"disp{suffix}"
+    code, _, err = run(["infer", str(left), str(right), "-o", str(out), "--color", str(tmp_path / "c.png")] + FAST,
+                       capsys)
+    assert code == 0, err
+    disparity = io.read_disparity(out)
+    assert disparity.shape == (64, 96) and np.isfinite(disparity).all()
+    assert io.read_image(tmp_path / "c.png").shape == (64, 96, 3)
+
+
+def test_infer_folders_matched_by_name_in_batches(tmp_path, capsys):
+    import cv2
+
+    for i in range(3):
+        image = np.random.default_rng(i).integers(0, 255, (64, 96, 3), dtype=np.uint8)
+        for side in ("left", "right"):
+            (tmp_path / side).mkdir(exist_ok=True)
+            cv2.imwrite(str(tmp_path / side / f"{i:03d}.png"), image)
+    cv2.imwrite(str(tmp_path / "left" / "only_left.png"), image)  # no partner: skipped
+    code, _, err = run(["infer", str(tmp_path / "left"), str(tmp_path / "right"), "-o", str(tmp_path / "out"),
+                        "--format", "npy", "--batch-size", "2"] + FAST, capsys)
+    assert code == 0, err
+    assert sorted(p.name for p in (tmp_path / "out").iterdir()) == ["000.npy", "001.npy", "002.npy"]
+
+
+def test_existing_output_is_kept_without_overwrite(tmp_path, capsys):
+    left, right = write_pair(tmp_path / "l")
+    out = tmp_path / "disp.npy"
+    io.write_npy(out, np.zeros(2))
+    code, _, err = run(["infer", str(left), str(right), "-o", str(out)] + FAST, capsys)
+    assert code == 2 and "exists (use --overwrite" in err
+    assert np.array_equal(io.read_npy(out), np.zeros(2))
+
+
+def user_errors(tmp_path):
+    import cv2
+
+    good, right = write_pair(tmp_path / "l")
+    (tmp_path / "corrupt.png").write_bytes(right.read_bytes()[:40])
+    cv2.imwrite(str(tmp_path / "small.png"), np.zeros((32, 32, 3), np.uint8))
+    (tmp_path / "empty_a").mkdir()
+    (tmp_path / "empty_b").mkdir()
+    state = torch.load(pathlib.Path(__file__).parent / "data" / "upstream_vectors.pt")
+    broken = dict(state["checkpoint"]["model"])
+    broken.pop(next(k for k in broken if "hourglass_2" in k))
+    torch.save({"model": broken}, tmp_path / "broken.ckpt")
+    out = str(tmp_path / "o.pfm")
+    return [
+        (["infer", str(tmp_path / "nope.png"), str(right), "-o", out], "nope.png: no such file"),
+        (["infer", str(tmp_path / "corrupt.png"), str(right), "-o", out], "not a readable image"),
+        (["infer", str(good), str(tmp_path / "small.png"), "-o", out], "is 96x64 but"),
+        (["infer", str(tmp_path / "empty_a"), str(tmp_path / "empty_b"), "-o", str(tmp_path / "o")], "no pairs"),
+        (["infer", str(good), str(right), "-o", out, "--max-disp", "100"], "max_disp must be a positive multiple of 32"),
+        (["infer", str(good), str(right), "-o", str(tmp_path / "o.tif")], "unknown output format"),
+        (["infer", str(good), str(right), "-o", out, "--checkpoint", str(tmp_path / "broken.ckpt")],
+         "matches none of"),
+        (["infer", str(good), str(right), "-o", out, "--checkpoint", str(tmp_path / "broken.ckpt"),
+          "--cost-volumes", "gwc,norm_correlation"], "missing"),
+        (["infer", str(good), str(right), "-o", out, "--checkpoint", str(tmp_path / "broken.ckpt"),
+          "--cost-volumes", "gwc,concat"], "missing"),
+        (["infer", str(good), str(right), "-o", out, "--half"] + FAST, "--half needs --device cuda"),
+    ]
+
+
+def test_user_errors_exit_2_with_one_line(tmp_path, capsys):
+    for argv, message in user_errors(tmp_path):
+        code, _, err = run(argv, capsys)
+        assert code == 2, (argv, err)
+        lines = err.strip().splitlines()
+        assert lines[-1].startswith("dcvsm: error: ") and message in lines[-1], (argv, err)
+        assert "Traceback" not in err
