@@ -66,13 +66,19 @@ def _read_bytes(path) -> bytes:
         raise UnreadableFileError(f"{path}: cannot read ({error.strerror})") from error
 
 
-def read_image(path) -> np.ndarray:
-    """-> uint8 [H, W, 3] RGB. 16-bit images are scaled to 8 bits; an alpha channel is dropped."""
+def _decode(path) -> np.ndarray:
+    """The file's pixels as OpenCV decodes them (any depth and channel count; colour as BGR)."""
     cv2 = _cv2()
     data = _read_bytes(path)
     image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED) if data else None
     if image is None:
         raise UnreadableFileError(f"{path}: not a readable image (corrupt, truncated or unknown format)")
+    return image
+
+
+def read_image(path) -> np.ndarray:
+    """-> uint8 [H, W, 3] RGB. 16-bit images are scaled to 8 bits; an alpha channel is dropped."""
+    image = _decode(path)
     if image.dtype == np.uint16:
         image = (image // 257).astype(np.uint8)
     if image.dtype != np.uint8:
@@ -124,11 +130,7 @@ def write_pfm(path, array: np.ndarray) -> None:
 
 def read_kitti_disparity(path) -> np.ndarray:
     """KITTI 16-bit PNG -> float32 [H, W] disparity; invalid pixels (stored as 0) are 0."""
-    cv2 = _cv2()
-    data = _read_bytes(path)
-    image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED) if data else None
-    if image is None:
-        raise UnreadableFileError(f"{path}: not a readable PNG")
+    image = _decode(path)
     if image.dtype != np.uint16 or image.ndim != 2:
         raise UnreadableFileError(f"{path}: a KITTI disparity is a 16-bit one-channel PNG, got "
                                   f"{image.dtype} with shape {image.shape}")
