@@ -47,10 +47,15 @@ setup(
     description="DCVSMNet stereo matching with fused cost-volume ops (C++/CUDA torch extension)",
     packages=["dcvsm_ext"] + find_packages("python"),
     package_dir={"dcvsm_ext": "dcvsm_ext", "": "python"},
+    package_data={"dcvsmnet": ["weights/*.pt"]},
     ext_modules=[extension()],
     entry_points={"console_scripts": ["dcvsm = dcvsmnet.cli:main"]},
     cmdclass={"build_ext": BuildExtension},
     python_requires=">=3.9",
-    install_requires=["torch>=2.4", "numpy", "opencv-python-headless"],
-    extras_require={"test": ["pytest", "pytest-benchmark", "hypothesis", "scikit-image"]},
+    install_requires=["torch>=2.4", "numpy", "opencv-python-headless", "tqdm"],
+    extras_require={
+        "test": ["pytest", "pytest-benchmark", "hypothesis", "scikit-image", "onnx>=1.23", "onnxscript>=0.7",
+                 "onnxruntime>=1.32"],
+        "onnx": ["onnx>=1.23", "onnxscript>=0.7", "onnxruntime>=1.32"],
+    },
 )

@@ -1,4 +1,5 @@
-"""The `dcvsm` command: help, demo, infer on files and folders, and one-line errors with exit status 2."""
+"""The `dcvsm` command: help, demo, infer on files and folders, and one-line errors with exit status 2
+(eval and bench: tests/test_eval.py)."""
 
 import pathlib
 import subprocess
@@ -41,6 +42,21 @@ def test_help(argv, capsys):
     assert "usage: dcvsm" in out
     if argv[0] == "infer":
         assert "--checkpoint" in out and "--color" in out and "--batch-size" in out
+
+
+@pytest.mark.parametrize("command,options", [
+    ("eval", ["--dataset", "--root", "--split", "--output-dir", "--limit", "--overwrite", "--checkpoint",
+              "kitti2015, kitti2012, middlebury2014, eth3d, sceneflow", "D1-bg/fg/all"]),
+    ("bench", ["--height", "--width", "--batch-size", "--repeats", "--warmup", "--ops", "--device", "ext,reference"]),
+])
+def test_eval_and_bench_help(command, options, capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        main([command, "--help"])
+    assert exit_info.value.code == 0
+    out = " ".join(capsys.readouterr().out.split())  # argparse wraps lines
+    assert out.startswith(f"usage: dcvsm {command}")
+    for option in options:
+        assert option in out, option
 
 
 def test_module_entry_point_runs_and_reports_errors_in_one_line(tmp_path):

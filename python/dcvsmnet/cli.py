@@ -1,4 +1,4 @@
-"""The `dcvsm` command (also `python -m dcvsmnet`): `demo` and `infer`.
+"""The `dcvsm` command (also `python -m dcvsmnet`): `demo`, `infer`, `eval`, `bench`, `export`, `train`.
 
 Every user error (a missing or corrupt file, mismatched images, a bad option) exits with status 2 and
 a one-line message on stderr, without a traceback. Outputs are written atomically and an existing
@@ -9,7 +9,11 @@ from __future__ import annotations
 
 import argparse
 import glob
+import math
+import os
 import pathlib
+import platform
+import statistics
 import sys
 import time
 
@@ -17,11 +21,14 @@ import numpy as np
 import torch
 
 from . import io
+from .backend import get_ops
 from .checkpoint import load_checkpoint
 from .config import DCVSMNetConfig
+from .datasets import DATASETS, SPLITS, list_samples
+from .evaluate import evaluate, get_protocol, output_paths, require_ground_truth
 from .inference import predict
 from .metrics import bad_pixel_rate, d1_error, end_point_error
-from .model import DCVSMNet
+from .model import INPUT_STRIDE, DCVSMNet
 
 IMAGE_SUFFIXES = {".png", ".jpg", ".jpeg", ".ppm", ".pgm", ".bmp", ".tif", ".tiff"}
 
@@ -187,16 +194,221 @@ def infer(args) -> int:
     return 0
 
 
-def _progress(total: int):
-    """A tqdm bar where tqdm is installed, else a line per file."""
-    try:
-        from tqdm import tqdm
+# ---- eval --------------------------------------------------------------------------------------------
 
-        bar = tqdm(total=total, unit="pair", file=sys.stderr)
-        return lambda target: bar.update(1)
-    except ImportError:
-        count = iter(range(1, total + 1))
-        return lambda target: print(f"[{next(count)}/{total}] {target}", file=sys.stderr)
+def evaluate_command(args) -> int:
+    """The paper's metrics on one benchmark: a table here, a per-image CSV and a summary JSON."""
+    protocol = get_protocol(args.dataset)
+    split = args.split or protocol.split
+    if args.limit is not None and args.limit < 1:
+        raise UsageError(f"--limit must be >= 1, got {args.limit}")
+    outputs = output_paths(args.output_dir, args.dataset, split)
+    for path in outputs:
+        check_writable(path, args.overwrite)
+    # The data is checked before the model is built: a wrong --root fails at once, in one line.
+    samples = list_samples(args.dataset, args.root, split)[:args.limit]
+    require_ground_truth(samples, args.dataset, split)
+    model = build_model(args)
+    config = getattr(model, "config", None)  # None for a stand-in predictor (the tests' stub)
+    weights = f"checkpoint {args.checkpoint}" if args.checkpoint else "random weights"
+    description = (f"DCVSMNet {config.name} ({weights}, {args.device}{', float16' if args.half else ''})"
+                   if config else None)
+    result = evaluate(model, args.dataset, args.root, split, samples=samples, output_dir=args.output_dir,
+                      max_disp=getattr(config, "max_disp", args.max_disp), progress=_progress(len(samples)),
+                      description=description)
+    summary = result.summary
+    left_out = f", {len(summary['images_left_out'])} left out" if summary["images_left_out"] else ""
+    print(f"{args.dataset} {split}: {summary['images']} images{left_out}; {summary['averaging']}")
+    print(_table(["metric", "value"], [[name, _value(v, summary["units"][name])]
+                                       for name, v in summary["metrics"].items()], align="lr"))
+    print(f"wrote {outputs[0]} and {outputs[1]}")
+    return 0
+
+
+def _value(value: float, unit: str) -> str:
+    return "n/a" if math.isnan(value) else f"{value:.3f} px" if unit == "px" else f"{value:.2f} %"
+
+
+def _table(header: list[str], rows: list[list[str]], align: str) -> str:
+    """A Markdown table (pastes into the README); align: one 'l' or 'r' per column."""
+    widths = [max(len(str(r[i])) for r in [header] + rows) for i in range(len(header))]
+
+    def line(cells):
+        return "| " + " | ".join(str(c).ljust(w) if a == "l" else str(c).rjust(w)
+                                 for c, w, a in zip(cells, widths, align)) + " |"
+
+    rule = "|" + "|".join("-" * (w + 1) + ":" if a == "r" else "-" * (w + 2) for w, a in zip(widths, align)) + "|"
+    return "\n".join([line(header), rule] + [line(r) for r in rows])
+
+
+# ---- bench -------------------------------------------------------------------------------------------
+
+def bench(args) -> int:
+    """Time the network's forward (eval, no_grad, CUDA synchronised) on random inputs of one size."""
+    for option, value in (("--height", args.height), ("--width", args.width)):
+        if value < INPUT_STRIDE or value % INPUT_STRIDE:
+            raise UsageError(f"{option} must be a positive multiple of {INPUT_STRIDE}, got {value} "
+                             "(the network's input stride; dcvsm infer pads any size)")
+    device = torch.device(args.device)
+    repeats = args.repeats if args.repeats is not None else (20 if device.type == "cuda" else 5)
+    warmup = args.warmup if args.warmup is not None else (5 if device.type == "cuda" else 1)
+    if repeats < 1 or warmup < 0:
+        raise UsageError(f"--repeats must be >= 1 and --warmup >= 0, got {repeats} and {warmup}")
+    implementations = args.ops.split(",")
+    if not implementations or len(set(implementations)) != len(implementations) \
+            or not set(implementations) <= {"ext", "reference"}:
+        raise UsageError(f"--ops takes ext, reference or both, comma separated, got {args.ops!r}")
+    try:
+        op_sets = [get_ops(name) for name in implementations]
+    except ImportError as error:
+        raise UsageError(str(error)) from None
+
+    model = build_model(args)
+    param = next(model.parameters())
+    generator = torch.Generator().manual_seed(0)
+    left, right = (torch.randn(args.batch_size, 3, args.height, args.width, generator=generator)
+                   .to(param.device, param.dtype) for _ in range(2))
+    rows = []
+    for ops in op_sets:
+        model.ops = ops  # the same weights on another implementation of the six fused ops
+        seconds = _time_forward(model, left, right, repeats, warmup)
+        median = statistics.median(seconds)
+        rows.append([ops.name, f"{1000 * median:.1f}", f"{1000 * min(seconds):.1f}",
+                     f"{args.batch_size / median:.2f}"])
+    print(f"DCVSMNet {model.config.name}: forward (eval, no_grad), batch {args.batch_size} at "
+          f"{args.height}x{args.width}, {str(param.dtype).removeprefix('torch.')}, "
+          f"{warmup} warm-up + {repeats} timed runs")
+    print(f"device: {_device_name(param.device)}; torch {torch.__version__}; CPU: {_cpu_name()}, "
+          f"{torch.get_num_threads()} threads")
+    print(_table(["ops", "median (ms)", "min (ms)", "pairs/s"], rows, align="lrrr"))
+    return 0
+
+
+def _time_forward(model: DCVSMNet, left: torch.Tensor, right: torch.Tensor, repeats: int, warmup: int) -> list[float]:
+    """Seconds of each timed forward; CUDA is synchronised before and after each."""
+    sync = torch.cuda.synchronize if left.device.type == "cuda" else (lambda: None)
+    seconds = []
+    with torch.no_grad():
+        for i in range(warmup + repeats):
+            sync()
+            start = time.perf_counter()
+            model(left, right)
+            sync()
+            if i >= warmup:
+                seconds.append(time.perf_counter() - start)
+    return seconds
+
+
+def _device_name(device: torch.device) -> str:
+    if device.type == "cuda":
+        return f"{torch.cuda.get_device_name(device)} (CUDA {torch.version.cuda})"
+    return str(device)
+
+
+def _cpu_name() -> str:
+    try:
+        for line in pathlib.Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine() or "unknown"
+
+
+def _progress(total: int):
+    """A tqdm bar on stderr when it is a terminal (none in logs and pipes, where errors stay one line)."""
+    from tqdm import tqdm
+
+    bar = tqdm(total=total, unit="pair", file=sys.stderr, disable=None)
+    return lambda target: bar.update(1)
+
+
+# ---- export ------------------------------------------------------------------------------------------
+
+def export_command(args) -> int:
+    from .export import export_onnx, require_onnx
+
+    require_onnx()  # before the model is built: say how to install it and stop
+    output = pathlib.Path(args.onnx)
+    check_writable(output, args.overwrite)
+    model = build_model(args)
+    export_onnx(model, output, args.height, args.width, batch=args.batch, opset=args.opset)
+    print(f"dcvsm export: wrote {output} ({args.height}x{args.width}, batch {args.batch}, opset {args.opset}; "
+          "inputs left, right: ImageNet-normalised float32 [B, 3, H, W]; output disparity [B, H, W])")
+    return 0
+
+
+# ---- train -------------------------------------------------------------------------------------------
+
+def _size(text: str) -> tuple[int, int]:
+    """'256x512' -> (256, 512): height x width."""
+    try:
+        h, w = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected HEIGHTxWIDTH such as 256x512, got {text!r}") from None
+    return h, w
+
+
+def _ints(text: str) -> tuple[int, ...]:
+    try:
+        return tuple(int(v) for v in text.split(",") if v)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated epochs such as 20,32,40, got {text!r}") from None
+
+
+def train_command(args) -> int:
+    from .train import TrainConfig, train
+
+    config = TrainConfig(
+        dataset=args.dataset, output_dir=args.output_dir, roots=tuple(args.root or ()),
+        cost_volumes=tuple((args.cost_volumes or "gwc,norm_correlation").split(",")), max_disp=args.max_disp,
+        epochs=args.epochs, lr=args.lr, milestones=args.milestones, lr_gamma=args.lr_gamma,
+        batch_size=args.batch_size, crop=args.crop, epoch_size=args.epoch_size, val_size=args.val_size,
+        val_crop=args.val_crop, val_every=args.val_every, checkpoint_every=args.checkpoint_every,
+        log_every=args.log_every, max_steps=args.max_steps, max_minutes=args.max_minutes, bf16=args.bf16,
+        clip_grad=args.clip_grad, workers=args.workers, seed=args.seed, device=args.device, init=args.init,
+        resume=args.resume)
+    summary = train(config)
+    if int(os.environ.get("RANK", "0")) == 0:
+        print(f"dcvsm train: {summary['step']} steps, epoch {summary['epoch']}; outputs in {args.output_dir}")
+    return 0
+
+
+def add_train_parser(sub) -> None:
+    p = sub.add_parser("train", help="train or fine-tune (also under torchrun for DDP)",
+                       description="Train DCVSMNet on SceneFlow, KITTI or procedural scenes. Defaults follow the "
+                                   "paper: Adam, lr 1e-3 halved at epochs 20,32,40,48,56 of 60 (SceneFlow, procedural) "
+                                   "or 1e-3 then 1e-4 from epoch 300 of 600 (KITTI). Multi-GPU: "
+                                   "torchrun --nproc_per_node N -m dcvsmnet train ...")
+    p.add_argument("--dataset", required=True, choices=["sceneflow", "kitti", "procedural"])
+    p.add_argument("--root", action="append",
+                   help="dataset folder (kitti: give a KITTI 2015 and/or a KITTI 2012 root, --root twice)")
+    p.add_argument("--output-dir", required=True, help="checkpoints, log.jsonl and curves.png go here")
+    p.add_argument("--cost-volumes", help="two (or one) of gwc, gwc_subtract, norm_correlation, concat "
+                                          "(default gwc,norm_correlation)")
+    p.add_argument("--max-disp", type=int, default=192, help="disparity range, a multiple of 32")
+    p.add_argument("--epochs", type=int, help="default: the dataset's schedule")
+    p.add_argument("--lr", type=float, help="initial learning rate (default 1e-3)")
+    p.add_argument("--milestones", type=_ints, help="epochs at which the learning rate drops, e.g. 20,32,40")
+    p.add_argument("--lr-gamma", type=float, help="the factor of each drop (default 0.5; KITTI 0.1)")
+    p.add_argument("--batch-size", type=int, default=8, help="per process")
+    p.add_argument("--crop", type=_size, default=(256, 512), help="training crop HEIGHTxWIDTH")
+    p.add_argument("--epoch-size", type=int, default=4000, help="procedural: scenes per epoch")
+    p.add_argument("--val-size", type=int, default=32, help="procedural: held-out scenes")
+    p.add_argument("--val-crop", type=_size, help="procedural: size of the held-out scenes (default --crop)")
+    p.add_argument("--val-every", type=int, default=1, help="validate every N epochs")
+    p.add_argument("--checkpoint-every", type=int, default=500, help="steps")
+    p.add_argument("--log-every", type=int, default=10, help="steps")
+    p.add_argument("--max-steps", type=int, help="stop (with a checkpoint) after this many steps")
+    p.add_argument("--max-minutes", type=float, help="stop (with a checkpoint) after this much wall time")
+    p.add_argument("--bf16", action="store_true", help="bfloat16 autocast (mixed precision)")
+    p.add_argument("--clip-grad", type=float, help="clip the gradient norm to this value (default: no clipping)")
+    p.add_argument("--workers", type=int, default=4, help="DataLoader workers (file datasets)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--device", help="cpu or cuda (default: cuda if available)")
+    p.add_argument("--init", help="start from these weights (e.g. a SceneFlow model for KITTI)")
+    p.add_argument("--resume", action="store_true", help="continue the run in --output-dir exactly")
+    p.set_defaults(run=train_command)
 
 
 # ---- the command -------------------------------------------------------------------------------------
@@ -222,6 +434,51 @@ def make_parser() -> argparse.ArgumentParser:
     p.add_argument("--overwrite", action="store_true")
     add_model_options(p)
     p.set_defaults(run=infer)
+
+    p = sub.add_parser("eval", help="the paper's metrics on a benchmark: a table, a per-image CSV, a summary JSON",
+                       description="Score the network on a benchmark in its official layout. KITTI 2015: "
+                                   "D1-bg/fg/all, EPE; KITTI 2012: Out-Noc/All at 3 and 4 px, EPE; Middlebury "
+                                   "2014: bad-2.0, EPE; ETH3D: bad-1.0, EPE (non-occluded and all); SceneFlow: "
+                                   "EPE, D1 over 0 < gt < max-disp. The summary JSON says how images are "
+                                   "averaged (pooled pixels for KITTI 2015, as its devkit).")
+    p.add_argument("--dataset", required=True, metavar="NAME", help=f"one of {', '.join(DATASETS)}")
+    p.add_argument("--root", required=True, help="the dataset folder (see dcvsmnet.datasets for the layouts)")
+    p.add_argument("--split", metavar="SPLIT",
+                   help=f"{' or '.join(SPLITS)} (default: the one with ground truth: test for sceneflow, else train)")
+    p.add_argument("-o", "--output-dir", default=".",
+                   help="folder for <dataset>_<split>_per_image.csv and _summary.json (default: here)")
+    p.add_argument("--limit", type=int, help="only the first N samples (sorted by name)")
+    p.add_argument("--overwrite", action="store_true")
+    add_model_options(p)
+    p.set_defaults(run=evaluate_command)
+
+    p = sub.add_parser("bench", help="time the network's forward at one size on this machine",
+                       description="Times the eval forward (no_grad, CUDA synchronised) on random inputs and "
+                                   "prints the median and fastest run per implementation of the fused ops.")
+    p.add_argument("--height", type=int, default=384, help="input height, a multiple of 32 (default 384)")
+    p.add_argument("--width", type=int, default=1248, help="input width, a multiple of 32 (default 1248)")
+    p.add_argument("--batch-size", type=int, default=1)
+    p.add_argument("--repeats", type=int, help="timed runs (default 20 on CUDA, 5 on the CPU)")
+    p.add_argument("--warmup", type=int, help="untimed runs first (default 5 on CUDA, 1 on the CPU)")
+    p.add_argument("--ops", default="ext,reference",
+                   help="implementations of the fused ops to time, comma separated (default ext,reference)")
+    add_model_options(p)
+    p.set_defaults(run=bench)
+
+    p = sub.add_parser("export", help="write the network as an ONNX file for one input size",
+                       description="Exports the network for a fixed input size with ONNX-friendly versions of the "
+                                   "fused ops (needs pip install \"dcvsmnet[onnx]\"). The file does no padding: "
+                                   "height and width must be multiples of 32.")
+    p.add_argument("--onnx", required=True, help="output .onnx file")
+    p.add_argument("--height", type=int, required=True, help="input height, a multiple of 32")
+    p.add_argument("--width", type=int, required=True, help="input width, a multiple of 32")
+    p.add_argument("--batch", type=int, default=1, help="fixed batch size of the graph (default 1)")
+    p.add_argument("--opset", type=int, default=18, help="ONNX opset, 18 or newer (default 18)")
+    p.add_argument("--overwrite", action="store_true")
+    add_model_options(p)
+    p.set_defaults(run=export_command)
+
+    add_train_parser(sub)
     return parser
 
 
@@ -232,7 +489,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     try:
         return args.run(args)
-    except (ValueError, FileNotFoundError, IsADirectoryError, PermissionError) as error:
+    except (ValueError, ImportError, FileNotFoundError, IsADirectoryError, PermissionError) as error:
         message = str(error).splitlines()[0] if str(error) else type(error).__name__
         print(f"dcvsm: error: {message}", file=sys.stderr)
         return 2

@@ -1,0 +1,593 @@
+"""Training: `dcvsm train` and `train(TrainConfig(...))`.
+
+One loop for the three data sources: SceneFlow and KITTI files (`datasets.list_samples`) and the
+procedural generator (`procedural.generate`, rendered on the training device). The defaults are the
+paper's: Adam (0.9, 0.999), lr 1e-3 halved at epochs 20, 32, 40, 48, 56 of 60 (SceneFlow; the
+procedural schedule has the same shape over epochs of `epoch_size` scenes) or 1e-3 then 1e-4 from
+epoch 300 of 600 (KITTI fine-tuning), loss weights 1.0 / 0.3 (`losses.disparity_loss`), random crops of
+256x512, the authors' asymmetric colour jitter and occluding patch in the right view.
+
+Runs are exactly resumable: what a step sees depends only on (seed, epoch, position) (the data order
+is a seeded permutation per epoch, each sample's augmentation has its own seeded generator), and a
+checkpoint holds the model, optimiser, scheduler, position and RNG states. Under `torchrun` each
+process trains one replica (DistributedDataParallel; NCCL on GPUs, gloo on CPU); rank 0 alone logs
+and writes checkpoints.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import pathlib
+import random
+import sys
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+import torch.distributed as dist
+import torch.nn.functional as F
+
+from . import io
+from .checkpoint import load_checkpoint, save_checkpoint
+from .config import DCVSMNetConfig
+from .inference import normalize, predict
+from .losses import disparity_loss
+from .metrics import bad_pixel_rate, d1_error, end_point_error, valid_mask
+from .model import INPUT_STRIDE, DCVSMNet
+
+STATE_FILE = "train_state.pt"  # everything needed to resume
+BEST_FILE = "best.pt"  # the weights with the lowest validation EPE (our checkpoint format)
+FINAL_FILE = "final.pt"
+LOG_FILE = "log.jsonl"
+CURVES_FILE = "curves.png"
+
+
+@dataclass(frozen=True)
+class Schedule:
+    epochs: int
+    lr: float
+    milestones: tuple[int, ...]  # epochs at which the learning rate is multiplied by gamma
+    gamma: float
+    occlusion_patch_probability: float  # of the authors' occluding patch in the right view
+
+
+SCHEDULES = {
+    "sceneflow": Schedule(60, 1e-3, (20, 32, 40, 48, 56), 0.5, 0.5),
+    "kitti": Schedule(600, 1e-3, (300,), 0.1, 0.2),
+    "procedural": Schedule(60, 1e-3, (20, 32, 40, 48, 56), 0.5, 0.5),
+}
+FILE_DATASETS = {"sceneflow": ("sceneflow",), "kitti": ("kitti2015", "kitti2012")}
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """A training run. None means the dataset's default from `SCHEDULES`."""
+
+    dataset: str
+    output_dir: str
+    roots: tuple[str, ...] = ()  # sceneflow: one root; kitti: KITTI 2015 and/or 2012 roots
+    cost_volumes: tuple[str, ...] = ("gwc", "norm_correlation")
+    max_disp: int = 192
+    epochs: int | None = None
+    lr: float | None = None
+    milestones: tuple[int, ...] | None = None
+    lr_gamma: float | None = None
+    batch_size: int = 8  # per process
+    crop: tuple[int, int] = (256, 512)
+    epoch_size: int = 4000  # procedural: scenes per epoch (the file datasets' epoch is the file list)
+    val_size: int = 32  # procedural: held-out scenes (validation crop = `val_crop`)
+    val_crop: tuple[int, int] | None = None  # procedural; default `crop`
+    val_every: int = 1  # epochs
+    checkpoint_every: int = 500  # steps
+    log_every: int = 10  # steps
+    max_steps: int | None = None  # stop (with a checkpoint) after this many steps in all
+    max_minutes: float | None = None  # stop (with a checkpoint) after this much wall time in this process
+    bf16: bool = False
+    clip_grad: float | None = None  # max gradient norm; None: no clipping (the authors')
+    workers: int = 4
+    seed: int = 0
+    device: str | None = None  # default: cuda if available
+    ops: str = "ext"
+    init: str | None = None  # weights to start from (e.g. a SceneFlow model for KITTI fine-tuning)
+    resume: bool = False
+
+    def __post_init__(self) -> None:
+        if self.dataset not in SCHEDULES:
+            raise ValueError(f"dataset must be one of {sorted(SCHEDULES)}, got {self.dataset!r}")
+        if self.dataset in FILE_DATASETS and not self.roots:
+            raise ValueError(f"dataset {self.dataset!r} needs a root folder (--root)")
+        for name in ("batch_size", "epoch_size", "val_size", "val_every", "checkpoint_every", "log_every"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value <= 0:
+                raise ValueError(f"{name} must be a positive int, got {value!r}")
+        for name in ("crop", "val_crop"):
+            size = getattr(self, name)
+            if size is not None and (len(size) != 2 or any(s <= 0 or s % INPUT_STRIDE for s in size)):
+                raise ValueError(f"{name} must be (height, width), positive multiples of {INPUT_STRIDE}, got {size!r}")
+        for name in ("max_steps", "max_minutes"):
+            if getattr(self, name) is not None and not getattr(self, name) > 0:
+                raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
+        if self.clip_grad is not None and not self.clip_grad > 0:
+            raise ValueError(f"clip_grad must be positive, got {self.clip_grad}")
+        if self.workers < 0:
+            raise ValueError(f"workers must be >= 0, got {self.workers}")
+        DCVSMNetConfig(tuple(self.cost_volumes), self.max_disp)  # validates the variant
+
+    @property
+    def schedule(self) -> Schedule:
+        base = SCHEDULES[self.dataset]
+        return Schedule(self.epochs or base.epochs, self.lr or base.lr,
+                        tuple(self.milestones if self.milestones is not None else base.milestones),
+                        self.lr_gamma or base.gamma, base.occlusion_patch_probability)
+
+
+# ---- augmentation (the authors' recipe, on tensors) -------------------------------------------------
+
+_GRAY = (0.299, 0.587, 0.114)
+
+
+def _blend(image: torch.Tensor, other: torch.Tensor, factor: torch.Tensor) -> torch.Tensor:
+    return (factor * image + (1 - factor) * other).clamp(0, 1)
+
+
+def color_jitter(images: torch.Tensor, generator: torch.Generator) -> torch.Tensor:
+    """The authors' per-view jitter, as torchvision's adjust_* do it: brightness U(0.5, 2), gamma
+    U(0.8, 1.2), contrast U(0.8, 1.2), saturation U(0, 1.4), in that order.
+    images: Tensor[N, 3, H, W] in [0, 1] (the views to jitter independently) -> same shape."""
+    n = images.shape[0]
+
+    def uniform(low, high):
+        return (low + (high - low) * torch.rand(n, 1, 1, 1, generator=generator)).to(images)
+
+    gray_weights = images.new_tensor(_GRAY).view(1, 3, 1, 1)
+    images = (images * uniform(0.5, 2.0)).clamp(0, 1)
+    images = images.clamp_min(0).pow(uniform(0.8, 1.2))
+    mean_gray = (images * gray_weights).sum(1, keepdim=True).mean((2, 3), keepdim=True)
+    images = _blend(images, mean_gray, uniform(0.8, 1.2))
+    gray = (images * gray_weights).sum(1, keepdim=True)
+    return _blend(images, gray, uniform(0.0, 1.4))
+
+
+def occlusion_patch(right: torch.Tensor, generator: torch.Generator, probability: float) -> torch.Tensor:
+    """With `probability`, the authors' occluder: a rectangle of half-size U(35, 100) rows x U(25, 75)
+    columns filled with the image's mean colour. right: Tensor[3, H, W] -> a new tensor."""
+    if torch.rand((), generator=generator) >= probability:
+        return right
+    h, w = right.shape[-2:]
+    sy = min(int(35 + 65 * torch.rand((), generator=generator)), (h - 1) // 2)
+    sx = min(int(25 + 50 * torch.rand((), generator=generator)), (w - 1) // 2)
+    cy = sy + int((h - 2 * sy) * torch.rand((), generator=generator))
+    cx = sx + int((w - 2 * sx) * torch.rand((), generator=generator))
+    right = right.clone()
+    right[:, cy - sy:cy + sy, cx - sx:cx + sx] = right.mean((1, 2), keepdim=True)
+    return right
+
+
+def augment(left, right, disparity, crop, generator, patch_probability):
+    """One training sample: random crop, per-view jitter, occluding patch, normalisation.
+    left, right: Tensor[3, H, W] in [0, 1]; disparity: Tensor[H, W] -> the same at `crop` size, the
+    images ImageNet-normalised."""
+    h, w = disparity.shape
+    ch, cw = crop
+    if h < ch or w < cw:
+        raise ValueError(f"a {w}x{h} image is smaller than the {cw}x{ch} training crop")
+    y = int(torch.randint(h - ch + 1, (), generator=generator))
+    x = int(torch.randint(w - cw + 1, (), generator=generator))
+    views = torch.stack([left[:, y:y + ch, x:x + cw], right[:, y:y + ch, x:x + cw]])
+    jittered = color_jitter(views, generator)
+    right_view = occlusion_patch(jittered[1], generator, patch_probability)
+    left_view, right_view = normalize(torch.stack([jittered[0], right_view])).unbind(0)
+    return left_view, right_view, disparity[y:y + ch, x:x + cw].contiguous()
+
+
+def _sample_generator(seed: int, epoch: int, index: int) -> torch.Generator:
+    return torch.Generator().manual_seed(hash((seed, epoch, index)) & (2**63 - 1))
+
+
+class FileTrainingSet(torch.utils.data.Dataset):
+    """Training samples read from files; item (epoch, index) -> augmented crop (deterministic)."""
+
+    def __init__(self, samples, crop, seed: int, patch_probability: float) -> None:
+        self.samples, self.crop, self.seed, self.patch_probability = samples, crop, seed, patch_probability
+
+    def __len__(self) -> int:
+        return len(self.samples)
+
+    def __getitem__(self, key):
+        from .datasets import load_sample
+
+        epoch, index = key
+        data = load_sample(self.samples[index])
+        left, right = (torch.from_numpy(data[k]).permute(2, 0, 1).float() / 255 for k in ("left", "right"))
+        disparity = torch.from_numpy(data["disparity"])
+        generator = _sample_generator(self.seed, epoch, index)
+        left, right, disparity = augment(left, right, disparity, self.crop, generator, self.patch_probability)
+        return {"left": left, "right": right, "disparity": disparity}
+
+
+# ---- distributed -------------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class Process:
+    rank: int = 0
+    world_size: int = 1
+    device: torch.device = torch.device("cpu")
+
+    @property
+    def is_main(self) -> bool:
+        return self.rank == 0
+
+
+def _start_process(device: str | None) -> Process:
+    """Under torchrun (WORLD_SIZE > 1): join the process group, one device per process."""
+    world_size = int(os.environ.get("WORLD_SIZE", "1"))
+    wanted = device or ("cuda" if torch.cuda.is_available() else "cpu")
+    if wanted.startswith("cuda") and not torch.cuda.is_available():
+        raise ValueError("--device cuda: no CUDA GPU is available")
+    if world_size == 1:
+        return Process(device=torch.device(wanted))
+    local_rank = int(os.environ.get("LOCAL_RANK", "0"))
+    if wanted.startswith("cuda"):
+        torch.cuda.set_device(local_rank)
+        dist.init_process_group("nccl")
+        return Process(dist.get_rank(), world_size, torch.device("cuda", local_rank))
+    dist.init_process_group("gloo")
+    return Process(dist.get_rank(), world_size, torch.device("cpu"))
+
+
+# ---- the loop ----------------------------------------------------------------------------------------
+
+class Trainer:
+    def __init__(self, config: TrainConfig) -> None:
+        self.config = config
+        self.schedule = config.schedule
+        self.process = _start_process(config.device)
+        self.output = pathlib.Path(config.output_dir)
+        torch.manual_seed(config.seed)  # the same initial weights on every replica
+        if config.init:
+            model = load_checkpoint(config.init, variant=DCVSMNetConfig(tuple(config.cost_volumes), config.max_disp),
+                                    ops=config.ops)
+        else:
+            model = DCVSMNet(tuple(config.cost_volumes), config.max_disp, ops=config.ops)
+        self.model = model.to(self.process.device).train()
+        self.optimizer = torch.optim.Adam(self.model.parameters(), lr=self.schedule.lr, betas=(0.9, 0.999))
+        self.scheduler = torch.optim.lr_scheduler.MultiStepLR(self.optimizer, list(self.schedule.milestones),
+                                                              self.schedule.gamma)
+        self.step, self.epoch, self.position = 0, 0, 0  # position: batches done in this epoch
+        self.best_epe = math.inf
+        self.history: list[dict] = []
+        self.net = self.model
+        if self.process.world_size > 1:
+            ids = [self.process.device.index] if self.process.device.type == "cuda" else None
+            self.net = torch.nn.parallel.DistributedDataParallel(self.model, device_ids=ids)
+        if config.dataset in FILE_DATASETS:
+            self._prepare_files()
+        if self.process.device.type == "cuda":
+            torch.backends.cudnn.benchmark = True
+
+    # -- data
+    def _prepare_files(self) -> None:
+        from .datasets import list_samples
+
+        c = self.config
+        if c.dataset == "sceneflow":
+            train = list_samples("sceneflow", c.roots[0], "train")
+            self.val_samples = list_samples("sceneflow", c.roots[0], "test")
+        else:
+            samples = [s for root in c.roots for s in list_samples(_kitti_layout(root), root, "train")]
+            # Every 10th image is held out for validation.
+            train = [s for i, s in enumerate(samples) if i % 10]
+            self.val_samples = samples[::10]
+        self.train_set = FileTrainingSet(train, c.crop, c.seed, self.schedule.occlusion_patch_probability)
+
+    def steps_per_epoch(self) -> int:
+        c, world = self.config, self.process.world_size
+        size = c.epoch_size if c.dataset == "procedural" else len(self.train_set)
+        steps = size // (c.batch_size * world)
+        if steps == 0:
+            raise ValueError(f"an epoch of {size} samples holds no full batch of {c.batch_size} x {world} processes")
+        return steps
+
+    def batches(self):
+        """The rest of this epoch's batches (from `self.position`), as dicts on the device."""
+        c, p = self.config, self.process
+        steps = self.steps_per_epoch()
+        if c.dataset == "procedural":
+            from .procedural import generate
+
+            for position in range(self.position, steps):
+                first = (self.epoch * steps + position) * c.batch_size * p.world_size + p.rank * c.batch_size
+                seeds = [_training_seed(c.seed, first + i) for i in range(c.batch_size)]
+                scene = generate(seeds, *c.crop, max_disp=c.max_disp, device=p.device)
+                yield _augment_batch(scene, c.seed, self.epoch, first, self.schedule.occlusion_patch_probability)
+            return
+        sampler = torch.utils.data.DistributedSampler(self.train_set, p.world_size, p.rank, shuffle=True,
+                                                      seed=c.seed, drop_last=True)
+        sampler.set_epoch(self.epoch)
+        indices = list(sampler)[self.position * c.batch_size:steps * c.batch_size]
+        loader = torch.utils.data.DataLoader(self.train_set, batch_size=c.batch_size,
+                                             sampler=[(self.epoch, i) for i in indices],
+                                             num_workers=c.workers, drop_last=True,
+                                             pin_memory=p.device.type == "cuda")
+        for batch in loader:
+            yield {k: v.to(p.device, non_blocking=True) for k, v in batch.items()}
+
+    # -- one step
+    def train_step(self, batch) -> float:
+        c = self.config
+        with torch.autocast(self.process.device.type, dtype=torch.bfloat16, enabled=c.bf16):
+            full, quarter = self.net(batch["left"], batch["right"])
+        loss = disparity_loss(full.float(), quarter.float(), batch["disparity"], max_disp=c.max_disp)
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        if c.clip_grad is not None:
+            torch.nn.utils.clip_grad_norm_(self.model.parameters(), c.clip_grad)
+        self.optimizer.step()
+        return loss.item()
+
+    # -- validation
+    @torch.no_grad()
+    def validate(self) -> dict:
+        c = self.config
+        self.model.eval()
+        epe, d1, bad2 = [], [], []
+        try:
+            for est, gt in self._validation_pairs():
+                mask = valid_mask(gt, c.max_disp)
+                if not mask.any():
+                    continue
+                epe.append(end_point_error(est, gt, mask).item())
+                d1.append(d1_error(est, gt, mask).item())
+                bad2.append(bad_pixel_rate(est, gt, mask, 2.0).item())
+        finally:
+            self.model.train()
+        return {"val_epe": float(np.mean(epe)), "val_d1": 100 * float(np.mean(d1)),
+                "val_bad2": 100 * float(np.mean(bad2)), "val_images": len(epe)}
+
+    def _validation_pairs(self):
+        c, device = self.config, self.process.device
+        if c.dataset == "procedural":
+            from .procedural import generate
+
+            crop = c.val_crop or c.crop
+            for start in range(0, c.val_size, c.batch_size):
+                seeds = [_validation_seed(c.seed, i) for i in range(start, min(start + c.batch_size, c.val_size))]
+                scene = generate(seeds, *crop, max_disp=c.max_disp, device=device)
+                with torch.autocast(device.type, dtype=torch.bfloat16, enabled=c.bf16):
+                    est = self.model(normalize(scene["left"]), normalize(scene["right"]))
+                for e, g in zip(est.float(), scene["disparity"]):
+                    yield e, g
+            return
+        from .datasets import load_sample
+
+        for sample in self.val_samples:
+            data = load_sample(sample)
+            est = predict(self.model, data["left"], data["right"])
+            yield torch.from_numpy(est), torch.from_numpy(data["disparity"])
+
+    # -- checkpoints
+    def state(self) -> dict:
+        return {
+            "config": dataclasses.asdict(self.config),
+            "model_config": self.model.config.to_dict(),
+            "model": self.model.state_dict(),
+            "optimizer": self.optimizer.state_dict(),
+            "scheduler": self.scheduler.state_dict(),
+            "step": self.step, "epoch": self.epoch, "position": self.position,
+            "best_epe": self.best_epe, "history": self.history,
+            "rng": {"torch": torch.get_rng_state(), "numpy": np.random.get_state(), "python": random.getstate(),
+                    "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else None},
+        }
+
+    def save_state(self) -> None:
+        if self.process.is_main:
+            with io.atomic_output(self.output / STATE_FILE) as f:
+                torch.save(self.state(), f)
+
+    def load_state(self) -> bool:
+        path = self.output / STATE_FILE
+        if not path.is_file():
+            return False
+        state = torch.load(path, map_location="cpu", weights_only=False)
+        if state["model_config"] != self.model.config.to_dict():
+            raise ValueError(f"{path} holds a {DCVSMNetConfig.from_dict(state['model_config']).name} run, "
+                             f"not {self.model.config.name}")
+        self.model.load_state_dict(state["model"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.scheduler.load_state_dict(state["scheduler"])
+        self.step, self.epoch, self.position = state["step"], state["epoch"], state["position"]
+        self.best_epe, self.history = state["best_epe"], state["history"]
+        rng = state["rng"]
+        torch.set_rng_state(rng["torch"])
+        np.random.set_state(rng["numpy"])
+        random.setstate(rng["python"])
+        if rng["cuda"] is not None and torch.cuda.is_available() and len(rng["cuda"]) == torch.cuda.device_count():
+            torch.cuda.set_rng_state_all(rng["cuda"])
+        return True
+
+    # -- logging
+    def log(self, record: dict) -> None:
+        if not self.process.is_main:
+            return
+        record = {"step": self.step, "epoch": self.epoch, **record}
+        self.history.append(record)
+        with open(self.output / LOG_FILE, "a") as f:
+            f.write(json.dumps(record) + "\n")
+
+    def _rewrite_log(self) -> None:
+        """On resume, the log is what the checkpoint saw: lines a killed run wrote after it are dropped."""
+        if self.process.is_main:
+            with io.atomic_output(self.output / LOG_FILE, "w") as f:
+                f.writelines(json.dumps(r) + "\n" for r in self.history)
+
+    # -- the run
+    def run(self) -> dict:
+        c = self.config
+        if self.process.is_main:
+            self.output.mkdir(parents=True, exist_ok=True)
+        if c.resume:
+            if not self.load_state():
+                raise ValueError(f"--resume: no {STATE_FILE} in {self.output}")
+            self._rewrite_log()
+        elif self.process.is_main and (self.output / STATE_FILE).exists():
+            raise ValueError(f"{self.output} holds a run already: pass --resume to continue it "
+                             "or choose another --output-dir")
+        steps = self.steps_per_epoch()
+        losses: list[float] = []
+        clock, samples = time.perf_counter(), 0
+        deadline = time.monotonic() + 60 * c.max_minutes if c.max_minutes else math.inf
+        while self.epoch < self.schedule.epochs:
+            bar = _progress(steps, self.position, f"epoch {self.epoch}") if self.process.is_main else None
+            for batch in self.batches():
+                loss = self.train_step(batch)
+                self.step += 1
+                self.position += 1
+                losses.append(loss)
+                samples += c.batch_size * self.process.world_size
+                if bar:
+                    bar(loss)
+                if self.step % c.log_every == 0:
+                    seconds = time.perf_counter() - clock
+                    self.log({"loss": float(np.mean(losses)), "lr": self.optimizer.param_groups[0]["lr"],
+                              "samples_per_s": samples / seconds})
+                    losses, clock, samples = [], time.perf_counter(), 0
+                if self.step % c.checkpoint_every == 0:
+                    self.save_state()
+                out_of_time = self._any_process(time.monotonic() > deadline)
+                if (c.max_steps is not None and self.step >= c.max_steps) or out_of_time:
+                    self.save_state()
+                    return self._finish(stopped=True)
+            self.epoch += 1
+            self.position = 0
+            self.scheduler.step()
+            if self.epoch % c.val_every == 0 or self.epoch == self.schedule.epochs:
+                self._validate_and_keep_best()
+            self.save_state()
+        return self._finish(stopped=False)
+
+    def _any_process(self, flag: bool) -> bool:
+        """Whether `flag` holds on any process (so that all stop at the same step)."""
+        if self.process.world_size == 1:
+            return flag
+        value = torch.tensor([float(flag)], device=self.process.device)
+        dist.all_reduce(value, op=dist.ReduceOp.MAX)
+        return bool(value.item())
+
+    def _validate_and_keep_best(self) -> None:
+        if not self.process.is_main:
+            return
+        metrics = self.validate()
+        self.log(metrics)
+        if metrics["val_epe"] < self.best_epe:
+            self.best_epe = metrics["val_epe"]
+            save_checkpoint(self.model, self.output / BEST_FILE, step=self.step, epoch=self.epoch, **metrics)
+        plot_curves(self.history, self.output / CURVES_FILE)
+
+    def _finish(self, stopped: bool) -> dict:
+        summary = {"step": self.step, "epoch": self.epoch, "stopped_early": stopped}
+        if self.process.world_size > 1:
+            summary["replica_max_abs_diff"] = _replica_difference(self.model)
+        if self.process.is_main:
+            save_checkpoint(self.model, self.output / FINAL_FILE, step=self.step, epoch=self.epoch)
+            self.log({"finished": summary})
+        return summary
+
+
+def _replica_difference(model: torch.nn.Module) -> float:
+    """The largest |difference| between any replica's parameters and rank 0's."""
+    flat = torch.cat([p.detach().reshape(-1).float() for p in model.parameters()])
+    gathered = [torch.empty_like(flat) for _ in range(dist.get_world_size())]
+    dist.all_gather(gathered, flat)
+    return max((g - gathered[0]).abs().max().item() for g in gathered)
+
+
+def _training_seed(seed: int, index: int) -> int:
+    return seed * 2**40 + index
+
+
+def _validation_seed(seed: int, index: int) -> int:
+    # A range no training seed reaches (training indices stay below 2**40).
+    return 2**62 + seed * 2**20 + index
+
+
+def _augment_batch(scene: dict, seed: int, epoch: int, first: int, patch_probability: float) -> dict:
+    """The authors' jitter and occluder on a generated batch (no crop: scenes come at the crop size)."""
+    lefts, rights = [], []
+    for i in range(scene["left"].shape[0]):
+        # The random factors come from a CPU generator; the images stay on their device.
+        generator = _sample_generator(seed, epoch, first + i)
+        views = color_jitter(torch.stack([scene["left"][i], scene["right"][i]]), generator)
+        lefts.append(views[0])
+        rights.append(occlusion_patch(views[1], generator, patch_probability))
+    return {"left": normalize(torch.stack(lefts)), "right": normalize(torch.stack(rights)),
+            "disparity": scene["disparity"]}
+
+
+def _kitti_layout(root: str) -> str:
+    root = pathlib.Path(root)
+    training = root / "training" if (root / "training").is_dir() else root
+    if (training / "image_2").is_dir():
+        return "kitti2015"
+    if (training / "colored_0").is_dir():
+        return "kitti2012"
+    raise ValueError(f"{root}: neither a KITTI 2015 (training/image_2) nor a KITTI 2012 (training/colored_0) folder")
+
+
+def _progress(total: int, done: int, label: str):
+    """A tqdm bar on stderr when it is a terminal (JSON lines in log.jsonl either way)."""
+    from tqdm import tqdm
+
+    bar = tqdm(total=total, initial=done, desc=label, unit="step", file=sys.stderr, leave=False, disable=None)
+
+    def update(loss: float) -> None:
+        bar.update(1)
+        bar.set_postfix(loss=f"{loss:.3f}")
+        if bar.n >= total:
+            bar.close()
+    return update
+
+
+# ---- the curves ----------------------------------------------------------------------------------------
+
+def plot_curves(history: list[dict], path) -> None:
+    """A PNG with the training loss and the validation EPE against the step (drawn with OpenCV)."""
+    import cv2
+
+    panels = []
+    for key, title in (("loss", "training loss"), ("val_epe", "validation EPE (px)")):
+        points = [(r["step"], r[key]) for r in history if key in r and math.isfinite(r[key])]
+        panel = np.full((300, 480, 3), 255, np.uint8)
+        cv2.putText(panel, title, (10, 22), cv2.FONT_HERSHEY_SIMPLEX, 0.6, (0, 0, 0), 1, cv2.LINE_AA)
+        left, top, right, bottom = 60, 40, 465, 270
+        cv2.rectangle(panel, (left, top), (right, bottom), (0, 0, 0), 1)
+        if points:
+            steps, values = np.array(points, dtype=np.float64).T
+            lo, hi = values.min(), values.max()
+            hi = hi if hi > lo else lo + 1
+            smax = max(steps.max(), 1)
+            xy = np.stack([left + (right - left) * steps / smax,
+                           bottom - (bottom - top) * (values - lo) / (hi - lo)], 1).round().astype(np.int32)
+            cv2.polylines(panel, [xy], False, (200, 60, 20), 2, cv2.LINE_AA)
+            for text, y in ((f"{hi:.3g}", top + 5), (f"{lo:.3g}", bottom)):
+                cv2.putText(panel, text, (5, y), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1, cv2.LINE_AA)
+            cv2.putText(panel, f"step {int(smax)}", (right - 80, bottom + 20), cv2.FONT_HERSHEY_SIMPLEX, 0.4,
+                        (0, 0, 0), 1, cv2.LINE_AA)
+        panels.append(panel)
+    ok, data = cv2.imencode(".png", np.hstack(panels))
+    if ok:
+        with io.atomic_output(path) as f:
+            f.write(data.tobytes())
+
+
+def train(config: TrainConfig) -> dict:
+    """Run (or resume) a training run; returns a summary (steps done, replica agreement under DDP)."""
+    trainer = Trainer(config)
+    try:
+        return trainer.run()
+    finally:
+        if dist.is_initialized():
+            dist.destroy_process_group()

@@ -1,0 +1,156 @@
+"""Training: the loop overfits a fixed batch, resumes exactly after a kill, trains on files in the
+official layouts, and keeps DDP replicas identical (2 gloo processes)."""
+
+import json
+import os
+import pathlib
+import socket
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+from dcvsmnet import io
+from dcvsmnet.train import LOG_FILE, STATE_FILE, TrainConfig, Trainer, color_jitter, occlusion_patch, train
+
+TINY = dict(max_disp=32, batch_size=2, crop=(64, 128), val_size=2, workers=0, log_every=1)
+
+
+def read_log(folder) -> list[dict]:
+    return [json.loads(line) for line in (pathlib.Path(folder) / LOG_FILE).read_text().splitlines()]
+
+
+def test_a_few_steps_overfit_a_fixed_procedural_batch(tmp_path):
+    trainer = Trainer(TrainConfig("procedural", str(tmp_path), lr=1e-3, **TINY))
+    batch = next(trainer.batches())
+    losses = [trainer.train_step(batch) for _ in range(40)]
+    assert all(np.isfinite(losses))
+    assert np.mean(losses[-5:]) < 0.5 * np.mean(losses[:3]), losses
+
+
+def test_a_killed_run_resumes_to_the_same_losses(tmp_path, monkeypatch):
+    # 3 epochs of 2 steps, a checkpoint every 2 steps, validation after every epoch.
+    config = dict(epochs=3, epoch_size=4, checkpoint_every=2, **TINY)
+    whole = tmp_path / "whole"
+    train(TrainConfig("procedural", str(whole), **config))
+
+    killed = tmp_path / "killed"
+    original_step = Trainer.train_step
+
+    def dies_at_step_5(self, batch):
+        if self.step == 4:  # after the checkpoint of step 4, before step 5 ends
+            raise KeyboardInterrupt
+        return original_step(self, batch)
+
+    monkeypatch.setattr(Trainer, "train_step", dies_at_step_5)
+    with pytest.raises(KeyboardInterrupt):
+        train(TrainConfig("procedural", str(killed), **config))
+    assert torch.load(killed / STATE_FILE, weights_only=False)["step"] == 4
+    monkeypatch.setattr(Trainer, "train_step", original_step)
+    with pytest.raises(ValueError, match="--resume"):  # an existing run is not overwritten
+        train(TrainConfig("procedural", str(killed), **config))
+    train(TrainConfig("procedural", str(killed), resume=True, **config))
+
+    expected, got = read_log(whole), read_log(killed)
+    assert [r["step"] for r in got] == [r["step"] for r in expected]
+    for a, b in zip(expected, got):
+        for key in ("loss", "val_epe", "val_d1", "lr"):
+            if key in a:
+                assert b[key] == a[key], (a, b)
+    assert expected[-1]["finished"]["step"] == 6
+    weights = [torch.load(folder / "final.pt", weights_only=True)["model"] for folder in (whole, killed)]
+    assert all(torch.equal(weights[0][k], weights[1][k]) for k in weights[0])
+    assert (whole / "curves.png").is_file() and (whole / "best.pt").is_file()
+
+
+def test_learning_rate_follows_the_schedule(tmp_path):
+    trainer = Trainer(TrainConfig("procedural", str(tmp_path), epochs=4, milestones=(1, 3), lr=1e-3,
+                                  lr_gamma=0.5, **TINY))
+    rates = []
+    for _ in range(4):
+        rates.append(trainer.optimizer.param_groups[0]["lr"])
+        trainer.scheduler.step()
+    assert rates == [1e-3, 5e-4, 5e-4, 2.5e-4]
+    assert TrainConfig("kitti", str(tmp_path), roots=("x",)).schedule.milestones == (300,)
+    assert TrainConfig("sceneflow", str(tmp_path), roots=("x",)).schedule.epochs == 60
+
+
+def test_augmentation_keeps_range_and_views_differ():
+    generator = torch.Generator().manual_seed(0)
+    views = torch.rand(2, 3, 64, 96)
+    jittered = color_jitter(views.clone(), generator)
+    assert jittered.shape == views.shape and jittered.min() >= 0 and jittered.max() <= 1
+    assert not torch.allclose(jittered[0] / views[0].clamp_min(1e-3), jittered[1] / views[1].clamp_min(1e-3))
+    patched = occlusion_patch(views[1], torch.Generator().manual_seed(1), probability=1.0)
+    changed = (patched != views[1]).any(0)
+    rows, cols = changed.any(1).nonzero(), changed.any(0).nonzero()
+    assert changed.sum() == (rows.max() - rows.min() + 1) * (cols.max() - cols.min() + 1)  # one rectangle
+    assert torch.allclose(patched[:, changed], views[1].mean((1, 2))[:, None].expand(3, int(changed.sum())))
+    assert torch.equal(occlusion_patch(views[1], generator, probability=0.0), views[1])
+
+
+@pytest.mark.parametrize("bad, message", [
+    (dict(dataset="imagenet"), "dataset must be one of"),
+    (dict(dataset="sceneflow"), "needs a root"),
+    (dict(batch_size=0), "batch_size must be a positive int"),
+    (dict(crop=(60, 128)), "multiples of 32"),
+    (dict(max_disp=30), "max_disp must be a positive multiple of 32"),
+])
+def test_bad_configurations_are_refused(tmp_path, bad, message):
+    arguments = {"dataset": "procedural", "output_dir": str(tmp_path), **bad}
+    with pytest.raises(ValueError, match=message):
+        TrainConfig(**arguments)
+
+
+def write_sceneflow(root, height=96, width=160):
+    """A tiny FlyingThings3D tree: 3 training and 1 test pair, the right view the left shifted by the disparity."""
+    import cv2
+
+    rng = np.random.default_rng(0)
+    for split, count in (("TRAIN", 3), ("TEST", 1)):
+        for i in range(count):
+            left = rng.integers(0, 255, (height, width, 3), dtype=np.uint8)
+            shift = 4 + i
+            right = np.roll(left, -shift, axis=1)
+            sequence = pathlib.Path(root, "frames_finalpass", split, "A", f"{i:04d}")
+            disparity_folder = pathlib.Path(root, "disparity", split, "A", f"{i:04d}", "left")
+            for view, image in (("left", left), ("right", right)):
+                (sequence / view).mkdir(parents=True, exist_ok=True)
+                cv2.imwrite(str(sequence / view / "0006.png"), image)
+            disparity_folder.mkdir(parents=True, exist_ok=True)
+            io.write_pfm(disparity_folder / "0006.pfm", np.full((height, width), shift, np.float32))
+
+
+def test_trains_on_a_sceneflow_layout(tmp_path):
+    write_sceneflow(tmp_path / "sceneflow")
+    summary = train(TrainConfig("sceneflow", str(tmp_path / "run"), roots=(str(tmp_path / "sceneflow"),),
+                                epochs=1, **{**TINY, "batch_size": 1}))
+    assert summary["step"] == 3
+    log = read_log(tmp_path / "run")
+    assert [r["step"] for r in log if "loss" in r] == [1, 2, 3]
+    validation = [r for r in log if "val_epe" in r]
+    assert len(validation) == 1 and validation[0]["val_images"] == 1 and np.isfinite(validation[0]["val_epe"])
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_two_process_gloo_ddp_keeps_replicas_identical(tmp_path):
+    command = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2",
+               "--master_addr", "127.0.0.1", "--master_port", str(_free_port()),
+               "-m", "dcvsmnet", "train", "--dataset", "procedural", "--output-dir", str(tmp_path),
+               "--max-disp", "32", "--batch-size", "1", "--crop", "64x128", "--epoch-size", "4",
+               "--epochs", "1", "--val-size", "1", "--workers", "0", "--device", "cpu", "--log-every", "1"]
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    result = subprocess.run(command, capture_output=True, text=True, timeout=300, env=env)
+    assert result.returncode == 0, result.stderr[-3000:]
+    log = read_log(tmp_path)
+    finished = log[-1]["finished"]
+    assert finished["step"] == 2  # 4 scenes, 2 processes, batch 1
+    assert finished["replica_max_abs_diff"] == 0.0
+    assert len([r for r in log if "loss" in r]) == 2  # rank 0 alone logs
