@@ -48,8 +48,12 @@ def test_help(argv, capsys):
     ("eval", ["--dataset", "--root", "--split", "--output-dir", "--limit", "--overwrite", "--checkpoint",
               "kitti2015, kitti2012, middlebury2014, eth3d, sceneflow", "D1-bg/fg/all"]),
     ("bench", ["--height", "--width", "--batch-size", "--repeats", "--warmup", "--ops", "--device", "ext,reference"]),
+    ("export", ["--onnx", "--height", "--width", "--batch", "--opset", "--overwrite", "--checkpoint",
+                "multiples of 32"]),
+    ("train", ["--dataset", "--root", "--output-dir", "--epochs", "--lr", "--milestones", "--batch-size", "--crop",
+               "--bf16", "--clip-grad", "--checkpoint-every", "--resume", "--init", "torchrun"]),
 ])
-def test_eval_and_bench_help(command, options, capsys):
+def test_subcommand_help(command, options, capsys):
     with pytest.raises(SystemExit) as exit_info:
         main([command, "--help"])
     assert exit_info.value.code == 0
@@ -152,3 +156,53 @@ def test_user_errors_exit_2_with_one_line(tmp_path, capsys):
         lines = err.strip().splitlines()
         assert lines[-1].startswith("dcvsm: error: ") and message in lines[-1], (argv, err)
         assert "Traceback" not in err
+
+
+def test_export_writes_an_onnx_file_that_onnxruntime_runs(tmp_path, capsys):
+    pytest.importorskip("onnxruntime")
+    target = tmp_path / "net.onnx"
+    code, out, err = run(["export", "--onnx", str(target), "--height", "64", "--width", "128", "--max-disp", "32"],
+                         capsys)
+    assert code == 0, err
+    assert "wrote" in out and target.stat().st_size > 1_000_000
+    import onnxruntime
+
+    session = onnxruntime.InferenceSession(str(target), providers=["CPUExecutionProvider"])
+    images = np.random.default_rng(0).standard_normal((2, 1, 3, 64, 128)).astype(np.float32)
+    (disparity,) = session.run(None, {"left": images[0], "right": images[1]})
+    assert disparity.shape == (1, 64, 128) and np.isfinite(disparity).all()
+    code, _, err = run(["export", "--onnx", str(target), "--height", "64", "--width", "128"], capsys)
+    assert code == 2 and "exists" in err  # kept without --overwrite
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["export", "--onnx", "x.onnx", "--height", "100", "--width", "128"], "--height must be a positive multiple of 32"),
+    (["train", "--dataset", "procedural", "--output-dir", "run", "--device", "gpu"], "--device must be cpu or cuda"),
+    (["bench", "--device", "tpu"], "--device must be cpu or cuda"),
+    (["train", "--dataset", "sceneflow", "--output-dir", "run"], "needs a root"),
+    (["train", "--dataset", "procedural", "--output-dir", "run", "--crop", "60x128"], "multiples of 32"),
+])
+def test_export_and_train_errors_exit_2_with_one_line(tmp_path, capsys, monkeypatch, argv, message):
+    monkeypatch.chdir(tmp_path)
+    code, _, err = run(argv, capsys)
+    lines = err.splitlines()
+    assert code == 2 and len(lines) == 1 and lines[0].startswith("dcvsm: error: ") and message in lines[0], err
+
+
+def test_export_without_onnx_says_how_to_install(tmp_path, capsys, monkeypatch):
+    import builtins
+
+    real_import = builtins.__import__
+
+    def no_onnx(name, *args, **kwargs):
+        if name.split(".")[0] in ("onnx", "onnxscript"):
+            raise ImportError(f"No module named {name!r}")
+        return real_import(name, *args, **kwargs)
+
+    monkeypatch.setattr(builtins, "__import__", no_onnx)
+    monkeypatch.setattr("importlib.import_module", lambda name, *a: no_onnx(name))
+    code, _, err = run(["export", "--onnx", str(tmp_path / "x.onnx"), "--height", "64", "--width", "128"], capsys)
+    assert code == 2
+    assert err.strip().splitlines() == ['dcvsm: error: ONNX export needs onnx and onnxscript, not installed: '
+                                        'pip install "dcvsmnet[onnx]"']
+    assert not (tmp_path / "x.onnx").exists()

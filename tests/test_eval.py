@@ -152,6 +152,10 @@ def test_limit_model_and_prediction_checks(tmp_path):
     assert [r["name"] for r in result.rows] == ["000000_10"] and stub.calls == [0]
     with pytest.raises(ValueError, match=r"the predictor returned shape \(64, 95\)"):
         evaluate(lambda left, right: np.zeros((H, W - 1), np.float32), "kitti2012", tmp_path)
+    with pytest.raises(ValueError, match=r"the predictor returned 1 non-finite disparities for .*000000_10"):
+        one_nan = np.ones((H, W), np.float32)
+        one_nan[3, 5] = np.nan
+        evaluate(lambda left, right: one_nan, "kitti2012", tmp_path)
     with pytest.raises(ValueError, match="kitti2012 test: no ground truth for 1 of 1 samples"):
         evaluate(stub, "kitti2012", tmp_path, "test")
     with pytest.raises(TypeError, match="predictor must be a DCVSMNet or a callable"):

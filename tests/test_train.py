@@ -13,7 +13,8 @@ import pytest
 import torch
 
 from dcvsmnet import io
-from dcvsmnet.train import LOG_FILE, STATE_FILE, TrainConfig, Trainer, color_jitter, occlusion_patch, train
+from dcvsmnet.train import (LOG_FILE, STATE_FILE, TrainConfig, Trainer, color_jitter, occlusion_patch, scene_numbers,
+                            train)
 
 TINY = dict(max_disp=32, batch_size=2, crop=(64, 128), val_size=2, workers=0, log_every=1)
 
@@ -31,26 +32,31 @@ def test_a_few_steps_overfit_a_fixed_procedural_batch(tmp_path):
 
 
 def test_a_killed_run_resumes_to_the_same_losses(tmp_path, monkeypatch):
-    # 3 epochs of 2 steps, a checkpoint every 2 steps, validation after every epoch.
-    config = dict(epochs=3, epoch_size=4, checkpoint_every=2, **TINY)
+    # 2 epochs of 3 steps, a checkpoint every 2 steps (so the one it resumes from is mid-epoch),
+    # validation after every epoch.
+    config = dict(epochs=2, epoch_size=6, checkpoint_every=2, **TINY)
     whole = tmp_path / "whole"
     train(TrainConfig("procedural", str(whole), **config))
 
     killed = tmp_path / "killed"
     original_step = Trainer.train_step
 
-    def dies_at_step_5(self, batch):
-        if self.step == 4:  # after the checkpoint of step 4, before step 5 ends
+    def dies_at_step_6(self, batch):
+        if self.step == 5:  # after the checkpoint of step 4 (epoch 1, position 1) and the log of step 5
             raise KeyboardInterrupt
         return original_step(self, batch)
 
-    monkeypatch.setattr(Trainer, "train_step", dies_at_step_5)
+    monkeypatch.setattr(Trainer, "train_step", dies_at_step_6)
     with pytest.raises(KeyboardInterrupt):
         train(TrainConfig("procedural", str(killed), **config))
-    assert torch.load(killed / STATE_FILE, weights_only=False)["step"] == 4
+    state = torch.load(killed / STATE_FILE, weights_only=False)
+    assert (state["step"], state["epoch"], state["position"]) == (4, 1, 1)
+    assert read_log(killed)[-1]["step"] == 5  # a line the resumed run must drop
     monkeypatch.setattr(Trainer, "train_step", original_step)
     with pytest.raises(ValueError, match="--resume"):  # an existing run is not overwritten
         train(TrainConfig("procedural", str(killed), **config))
+    with pytest.raises(ValueError, match="another run .*seed 0 -> 1"):  # nor continued with other data
+        train(TrainConfig("procedural", str(killed), resume=True, **{**config, "seed": 1}))
     train(TrainConfig("procedural", str(killed), resume=True, **config))
 
     expected, got = read_log(whole), read_log(killed)
@@ -60,26 +66,26 @@ def test_a_killed_run_resumes_to_the_same_losses(tmp_path, monkeypatch):
             if key in a:
                 assert b[key] == a[key], (a, b)
     assert expected[-1]["finished"]["step"] == 6
+    assert [r["step"] for r in got if "val_epe" in r] == [3, 6]
     weights = [torch.load(folder / "final.pt", weights_only=True)["model"] for folder in (whole, killed)]
     assert all(torch.equal(weights[0][k], weights[1][k]) for k in weights[0])
     assert (whole / "curves.png").is_file() and (whole / "best.pt").is_file()
 
 
-def test_learning_rate_follows_the_schedule(tmp_path):
-    trainer = Trainer(TrainConfig("procedural", str(tmp_path), epochs=4, milestones=(1, 3), lr=1e-3,
-                                  lr_gamma=0.5, **TINY))
-    rates = []
-    for _ in range(4):
-        rates.append(trainer.optimizer.param_groups[0]["lr"])
-        trainer.scheduler.step()
-    assert rates == [1e-3, 5e-4, 5e-4, 2.5e-4]
+def test_learning_rate_follows_the_schedule(tmp_path, monkeypatch):
+    # The real loop with the network step replaced: epochs of 2 steps, drops at epochs 1 and 3.
+    monkeypatch.setattr(Trainer, "train_step", lambda self, batch: self.optimizer.param_groups[0]["lr"])
+    train(TrainConfig("procedural", str(tmp_path), epochs=4, epoch_size=4, milestones=(1, 3), lr=1e-3,
+                      lr_gamma=0.5, val_every=10, **TINY))
+    rates = [(r["epoch"], r["lr"]) for r in read_log(tmp_path) if "lr" in r]
+    assert rates == [(0, 1e-3), (0, 1e-3), (1, 5e-4), (1, 5e-4), (2, 5e-4), (2, 5e-4), (3, 2.5e-4), (3, 2.5e-4)]
     assert TrainConfig("kitti", str(tmp_path), roots=("x",)).schedule.milestones == (300,)
     assert TrainConfig("sceneflow", str(tmp_path), roots=("x",)).schedule.epochs == 60
 
 
 def test_augmentation_keeps_range_and_views_differ():
     generator = torch.Generator().manual_seed(0)
-    views = torch.rand(2, 3, 64, 96)
+    views = torch.rand(2, 3, 256, 512)
     jittered = color_jitter(views.clone(), generator)
     assert jittered.shape == views.shape and jittered.min() >= 0 and jittered.max() <= 1
     assert not torch.allclose(jittered[0] / views[0].clamp_min(1e-3), jittered[1] / views[1].clamp_min(1e-3))
@@ -89,6 +95,14 @@ def test_augmentation_keeps_range_and_views_differ():
     assert changed.sum() == (rows.max() - rows.min() + 1) * (cols.max() - cols.min() + 1)  # one rectangle
     assert torch.allclose(patched[:, changed], views[1].mean((1, 2))[:, None].expand(3, int(changed.sum())))
     assert torch.equal(occlusion_patch(views[1], generator, probability=0.0), views[1])
+    # The authors' sizes: half-heights U(35, 100), half-widths U(25, 75).
+    sizes = []
+    for seed in range(200):
+        changed = (occlusion_patch(views[1], torch.Generator().manual_seed(seed), 1.0) != views[1]).any(0)
+        sizes.append((int(changed.any(1).sum()), int(changed.any(0).sum())))
+    heights, widths = np.array(sizes).T
+    assert 70 <= heights.min() < 90 and 180 < heights.max() <= 200, (heights.min(), heights.max())
+    assert 50 <= widths.min() < 65 and 135 < widths.max() <= 150, (widths.min(), widths.max())
 
 
 @pytest.mark.parametrize("bad, message", [
@@ -97,6 +111,12 @@ def test_augmentation_keeps_range_and_views_differ():
     (dict(batch_size=0), "batch_size must be a positive int"),
     (dict(crop=(60, 128)), "multiples of 32"),
     (dict(max_disp=30), "max_disp must be a positive multiple of 32"),
+    (dict(epochs=0), "epochs must be a positive int"),
+    (dict(lr=0.0), "lr must be positive"),
+    (dict(lr_gamma=0.0), r"lr_gamma must be in \(0, 1\]"),
+    (dict(milestones=(0, 5)), "milestones must be positive epochs"),
+    (dict(seed=-1), "seed must be an int in"),
+    (dict(holdout_every=1), "holdout_every must be 0 or an int >= 2"),
 ])
 def test_bad_configurations_are_refused(tmp_path, bad, message):
     arguments = {"dataset": "procedural", "output_dir": str(tmp_path), **bad}
@@ -134,6 +154,12 @@ def test_trains_on_a_sceneflow_layout(tmp_path):
     assert len(validation) == 1 and validation[0]["val_images"] == 1 and np.isfinite(validation[0]["val_epe"])
 
 
+def test_processes_share_each_batch_without_overlap():
+    for world in (1, 2, 4):
+        seen = [n for step in range(3) for rank in range(world) for n in scene_numbers(step, 8, rank, world)]
+        assert seen == list(range(24)), world
+
+
 def _free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -144,13 +170,13 @@ def test_two_process_gloo_ddp_keeps_replicas_identical(tmp_path):
     command = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2",
                "--master_addr", "127.0.0.1", "--master_port", str(_free_port()),
                "-m", "dcvsmnet", "train", "--dataset", "procedural", "--output-dir", str(tmp_path),
-               "--max-disp", "32", "--batch-size", "1", "--crop", "64x128", "--epoch-size", "4",
+               "--max-disp", "32", "--batch-size", "2", "--crop", "64x128", "--epoch-size", "4",
                "--epochs", "1", "--val-size", "1", "--workers", "0", "--device", "cpu", "--log-every", "1"]
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     result = subprocess.run(command, capture_output=True, text=True, timeout=300, env=env)
     assert result.returncode == 0, result.stderr[-3000:]
     log = read_log(tmp_path)
     finished = log[-1]["finished"]
-    assert finished["step"] == 2  # 4 scenes, 2 processes, batch 1
+    assert finished["step"] == 2  # 4 scenes, a batch of 2 split over 2 processes
     assert finished["replica_max_abs_diff"] == 0.0
     assert len([r for r in log if "loss" in r]) == 2  # rank 0 alone logs

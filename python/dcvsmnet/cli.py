@@ -26,9 +26,10 @@ from .checkpoint import load_checkpoint
 from .config import DCVSMNetConfig
 from .datasets import DATASETS, SPLITS, list_samples
 from .evaluate import evaluate, get_protocol, output_paths, require_ground_truth
-from .inference import predict
+from .inference import parse_device, predict
 from .metrics import bad_pixel_rate, d1_error, end_point_error
 from .model import INPUT_STRIDE, DCVSMNet
+from .pretrained import has_pretrained, load_pretrained
 
 IMAGE_SUFFIXES = {".png", ".jpg", ".jpeg", ".ppm", ".pgm", ".bmp", ".tif", ".tiff"}
 
@@ -40,16 +41,18 @@ class UsageError(ValueError):
 # ---- the model -------------------------------------------------------------------------------------
 
 def build_model(args) -> DCVSMNet:
-    device = torch.device(args.device)
-    if device.type == "cuda" and not torch.cuda.is_available():
-        raise UsageError("--device cuda: no CUDA GPU is available")
+    device = parse_device(args.device)
     # --cost-volumes / --max-disp name the variant: of a random network, or the one the checkpoint must hold.
     config = DCVSMNetConfig(tuple((args.cost_volumes or "gwc,norm_correlation").split(",")), args.max_disp)
     if args.checkpoint:
         model = load_checkpoint(args.checkpoint, variant=config if args.cost_volumes else None)
+    elif has_pretrained() and config.cost_volumes == DCVSMNetConfig().cost_volumes:
+        model = load_pretrained(max_disp=args.max_disp)
     else:
-        print("dcvsm: no pretrained weights are shipped yet: running a randomly initialised network "
-              f"({config.name}, seed 0); its disparities are not meaningful", file=sys.stderr)
+        why = ("no pretrained weights are shipped yet" if not has_pretrained()
+               else "the shipped weights are for gwc,norm_correlation")
+        print(f"dcvsm: {why}: running a randomly initialised network ({config.name}, seed 0); "
+              "its disparities are not meaningful", file=sys.stderr)
         torch.manual_seed(0)
         model = DCVSMNet.from_config(config)
     model = model.eval().to(device)
@@ -61,7 +64,7 @@ def build_model(args) -> DCVSMNet:
 
 
 def add_model_options(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--checkpoint", help="weights: ours or the authors' .ckpt (default: none shipped yet)")
+    parser.add_argument("--checkpoint", help="weights: ours or the authors' .ckpt (default: the shipped weights)")
     parser.add_argument("--cost-volumes",
                         help="two (or one) of gwc, gwc_subtract, norm_correlation, concat, comma separated "
                              "(default gwc,norm_correlation; with --checkpoint: the variant it must hold)")
@@ -249,7 +252,7 @@ def bench(args) -> int:
         if value < INPUT_STRIDE or value % INPUT_STRIDE:
             raise UsageError(f"{option} must be a positive multiple of {INPUT_STRIDE}, got {value} "
                              "(the network's input stride; dcvsm infer pads any size)")
-    device = torch.device(args.device)
+    device = parse_device(args.device)
     repeats = args.repeats if args.repeats is not None else (20 if device.type == "cuda" else 5)
     warmup = args.warmup if args.warmup is not None else (5 if device.type == "cuda" else 1)
     if repeats < 1 or warmup < 0:
@@ -329,6 +332,10 @@ def export_command(args) -> int:
     from .export import export_onnx, require_onnx
 
     require_onnx()  # before the model is built: say how to install it and stop
+    for option, value in (("--height", args.height), ("--width", args.width)):
+        if value < INPUT_STRIDE or value % INPUT_STRIDE:
+            raise UsageError(f"{option} must be a positive multiple of {INPUT_STRIDE}, got {value} "
+                             "(the exported graph does no padding)")
     output = pathlib.Path(args.onnx)
     check_writable(output, args.overwrite)
     model = build_model(args)

@@ -111,6 +111,16 @@ def list_samples(dataset: str, root, split: str = "train") -> list[StereoSample]
     return sorted(samples, key=lambda s: s.name)
 
 
+def kitti_layout(root) -> str:
+    """Which KITTI a root holds: "kitti2015" (image_2/) or "kitti2012" (colored_0/), in it or in its training/."""
+    root = pathlib.Path(root)
+    for name in ("kitti2015", "kitti2012"):
+        layout = LAYOUTS[name]
+        if any((folder / layout.left).is_dir() for folder in (root, root / layout.splits["train"])):
+            return name
+    raise ValueError(f"{root}: neither a KITTI 2015 (training/image_2) nor a KITTI 2012 (training/colored_0) folder")
+
+
 def _holds_samples(layout: _Layout, folder: pathlib.Path) -> bool:
     if layout.kind == "kitti":
         return (folder / layout.left).is_dir()

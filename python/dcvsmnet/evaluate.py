@@ -195,6 +195,9 @@ def evaluate(predictor, dataset: str, root=None, split: str | None = None, *,
         if estimate.shape != data["disparity"].shape:
             raise ValueError(f"the predictor returned shape {estimate.shape} for {sample.left}, "
                              f"expected {data['disparity'].shape}")
+        if not np.isfinite(estimate).all():  # NaN compares False: it would pass every threshold
+            raise ValueError(f"the predictor returned {int((~np.isfinite(estimate)).sum())} non-finite "
+                             f"disparities for {sample.left}")
         rows.append(score_image(protocol, sample, data, estimate, max_disp))
         if progress is not None:
             progress(sample.name)

@@ -33,6 +33,19 @@ def _as_batch(name: str, image) -> tuple[torch.Tensor, bool]:
     return t, batched
 
 
+def parse_device(text: str) -> torch.device:
+    """'cpu', 'cuda', 'cuda:1' -> torch.device, with a ValueError naming --device for anything else."""
+    try:
+        device = torch.device(text)
+    except (RuntimeError, TypeError):
+        raise ValueError(f"--device must be cpu or cuda (or cuda:N), got {text!r}") from None
+    if device.type not in ("cpu", "cuda"):
+        raise ValueError(f"--device must be cpu or cuda (or cuda:N), got {text!r}")
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise ValueError(f"--device {text}: no CUDA GPU is available")
+    return device
+
+
 def normalize(images: torch.Tensor) -> torch.Tensor:
     """ImageNet normalisation, as the authors' transforms.Normalize. images: Tensor[B, 3, H, W] in [0, 1]."""
     mean = images.new_tensor(IMAGENET_MEAN).view(1, 3, 1, 1)

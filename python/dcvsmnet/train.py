@@ -34,7 +34,7 @@ import torch.nn.functional as F
 from . import io
 from .checkpoint import load_checkpoint, save_checkpoint
 from .config import DCVSMNetConfig
-from .inference import normalize, predict
+from .inference import normalize, parse_device, predict
 from .losses import disparity_loss
 from .metrics import bad_pixel_rate, d1_error, end_point_error, valid_mask
 from .model import INPUT_STRIDE, DCVSMNet
@@ -60,7 +60,11 @@ SCHEDULES = {
     "kitti": Schedule(600, 1e-3, (300,), 0.1, 0.2),
     "procedural": Schedule(60, 1e-3, (20, 32, 40, 48, 56), 0.5, 0.5),
 }
-FILE_DATASETS = {"sceneflow": ("sceneflow",), "kitti": ("kitti2015", "kitti2012")}
+FILE_DATASETS = ("sceneflow", "kitti")
+MAX_SEED = 2**20  # training and validation seeds of different runs stay apart (see _training_seed)
+# What a resumed run must share with the one it continues (epochs may grow; the rest is free).
+RUN_DEFINING = ("dataset", "roots", "cost_volumes", "max_disp", "lr", "milestones", "lr_gamma", "batch_size",
+                "crop", "epoch_size", "holdout_every", "bf16", "clip_grad", "seed", "ops", "init")
 
 
 @dataclass(frozen=True)
@@ -76,12 +80,13 @@ class TrainConfig:
     lr: float | None = None
     milestones: tuple[int, ...] | None = None
     lr_gamma: float | None = None
-    batch_size: int = 8  # per process
+    batch_size: int = 8  # in all: each of N processes takes batch_size / N (the authors' global batch)
     crop: tuple[int, int] = (256, 512)
     epoch_size: int = 4000  # procedural: scenes per epoch (the file datasets' epoch is the file list)
     val_size: int = 32  # procedural: held-out scenes (validation crop = `val_crop`)
     val_crop: tuple[int, int] | None = None  # procedural; default `crop`
     val_every: int = 1  # epochs
+    holdout_every: int = 10  # kitti: every Nth image is held out for validation; 0: train on all (the paper)
     checkpoint_every: int = 500  # steps
     log_every: int = 10  # steps
     max_steps: int | None = None  # stop (with a checkpoint) after this many steps in all
@@ -115,14 +120,29 @@ class TrainConfig:
             raise ValueError(f"clip_grad must be positive, got {self.clip_grad}")
         if self.workers < 0:
             raise ValueError(f"workers must be >= 0, got {self.workers}")
+        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or not 0 <= self.seed < MAX_SEED:
+            raise ValueError(f"seed must be an int in [0, {MAX_SEED}), got {self.seed!r}")
+        if not isinstance(self.holdout_every, int) or self.holdout_every < 0 or self.holdout_every == 1:
+            raise ValueError(f"holdout_every must be 0 or an int >= 2, got {self.holdout_every!r}")
+        if self.epochs is not None and (not isinstance(self.epochs, int) or self.epochs < 1):
+            raise ValueError(f"epochs must be a positive int, got {self.epochs!r}")
+        if self.lr is not None and not self.lr > 0:
+            raise ValueError(f"lr must be positive, got {self.lr!r}")
+        if self.lr_gamma is not None and not 0 < self.lr_gamma <= 1:
+            raise ValueError(f"lr_gamma must be in (0, 1], got {self.lr_gamma!r}")
+        if self.milestones is not None and not all(isinstance(m, int) and m > 0 for m in self.milestones):
+            raise ValueError(f"milestones must be positive epochs, got {self.milestones!r}")
         DCVSMNetConfig(tuple(self.cost_volumes), self.max_disp)  # validates the variant
 
     @property
     def schedule(self) -> Schedule:
         base = SCHEDULES[self.dataset]
-        return Schedule(self.epochs or base.epochs, self.lr or base.lr,
-                        tuple(self.milestones if self.milestones is not None else base.milestones),
-                        self.lr_gamma or base.gamma, base.occlusion_patch_probability)
+        def pick(value, default):
+            return default if value is None else value
+
+        return Schedule(pick(self.epochs, base.epochs), pick(self.lr, base.lr),
+                        tuple(pick(self.milestones, base.milestones)), pick(self.lr_gamma, base.gamma),
+                        base.occlusion_patch_probability)
 
 
 # ---- augmentation (the authors' recipe, on tensors) -------------------------------------------------
@@ -168,17 +188,17 @@ def occlusion_patch(right: torch.Tensor, generator: torch.Generator, probability
 
 
 def augment(left, right, disparity, crop, generator, patch_probability):
-    """One training sample: random crop, per-view jitter, occluding patch, normalisation.
-    left, right: Tensor[3, H, W] in [0, 1]; disparity: Tensor[H, W] -> the same at `crop` size, the
-    images ImageNet-normalised."""
+    """One training sample, in the authors' order: per-view jitter of the whole images, a random crop,
+    the occluding patch, normalisation. left, right: Tensor[3, H, W] in [0, 1]; disparity: Tensor[H, W]
+    -> the same at `crop` size, the images ImageNet-normalised."""
     h, w = disparity.shape
     ch, cw = crop
     if h < ch or w < cw:
-        raise ValueError(f"a {w}x{h} image is smaller than the {cw}x{ch} training crop")
+        raise ValueError(f"--crop {ch}x{cw} is larger than a {h}x{w} training image")
+    jittered = color_jitter(torch.stack([left, right]), generator)
     y = int(torch.randint(h - ch + 1, (), generator=generator))
     x = int(torch.randint(w - cw + 1, (), generator=generator))
-    views = torch.stack([left[:, y:y + ch, x:x + cw], right[:, y:y + ch, x:x + cw]])
-    jittered = color_jitter(views, generator)
+    jittered = jittered[:, :, y:y + ch, x:x + cw]
     right_view = occlusion_patch(jittered[1], generator, patch_probability)
     left_view, right_view = normalize(torch.stack([jittered[0], right_view])).unbind(0)
     return left_view, right_view, disparity[y:y + ch, x:x + cw].contiguous()
@@ -225,9 +245,7 @@ class Process:
 def _start_process(device: str | None) -> Process:
     """Under torchrun (WORLD_SIZE > 1): join the process group, one device per process."""
     world_size = int(os.environ.get("WORLD_SIZE", "1"))
-    wanted = device or ("cuda" if torch.cuda.is_available() else "cpu")
-    if wanted.startswith("cuda") and not torch.cuda.is_available():
-        raise ValueError("--device cuda: no CUDA GPU is available")
+    wanted = parse_device(device or ("cuda" if torch.cuda.is_available() else "cpu")).type
     if world_size == 1:
         return Process(device=torch.device(wanted))
     local_rank = int(os.environ.get("LOCAL_RANK", "0"))
@@ -246,6 +264,10 @@ class Trainer:
         self.config = config
         self.schedule = config.schedule
         self.process = _start_process(config.device)
+        world = self.process.world_size
+        if config.batch_size % world:
+            raise ValueError(f"--batch-size {config.batch_size} is not divisible by the {world} processes")
+        self.batch = config.batch_size // world  # this process's share of the batch
         self.output = pathlib.Path(config.output_dir)
         torch.manual_seed(config.seed)  # the same initial weights on every replica
         if config.init:
@@ -260,36 +282,43 @@ class Trainer:
         self.step, self.epoch, self.position = 0, 0, 0  # position: batches done in this epoch
         self.best_epe = math.inf
         self.history: list[dict] = []
+        self.pending_losses: list[float] = []  # since the last log line
         self.net = self.model
-        if self.process.world_size > 1:
+        if world > 1:
             ids = [self.process.device.index] if self.process.device.type == "cuda" else None
             self.net = torch.nn.parallel.DistributedDataParallel(self.model, device_ids=ids)
         if config.dataset in FILE_DATASETS:
             self._prepare_files()
         if self.process.device.type == "cuda":
+            # Autotuned kernels: faster, but on a GPU a resumed run then matches only to rounding.
             torch.backends.cudnn.benchmark = True
 
     # -- data
     def _prepare_files(self) -> None:
-        from .datasets import list_samples
+        from .datasets import kitti_layout, list_samples, load_sample
 
         c = self.config
         if c.dataset == "sceneflow":
             train = list_samples("sceneflow", c.roots[0], "train")
             self.val_samples = list_samples("sceneflow", c.roots[0], "test")
         else:
-            samples = [s for root in c.roots for s in list_samples(_kitti_layout(root), root, "train")]
-            # Every 10th image is held out for validation.
-            train = [s for i, s in enumerate(samples) if i % 10]
-            self.val_samples = samples[::10]
+            samples = [s for root in c.roots for s in list_samples(kitti_layout(root), root, "train")]
+            held_out = set(range(0, len(samples), c.holdout_every)) if c.holdout_every else set()
+            train = [s for i, s in enumerate(samples) if i not in held_out]
+            self.val_samples = [samples[i] for i in sorted(held_out)]
+        # Checked here, not in a DataLoader worker, whose errors arrive wrapped.
+        height, width = load_sample(train[0])["disparity"].shape
+        if height < c.crop[0] or width < c.crop[1]:
+            raise ValueError(f"--crop {c.crop[0]}x{c.crop[1]} is larger than the {height}x{width} image "
+                             f"{train[0].left}")
         self.train_set = FileTrainingSet(train, c.crop, c.seed, self.schedule.occlusion_patch_probability)
 
     def steps_per_epoch(self) -> int:
-        c, world = self.config, self.process.world_size
+        c = self.config
         size = c.epoch_size if c.dataset == "procedural" else len(self.train_set)
-        steps = size // (c.batch_size * world)
+        steps = size // c.batch_size
         if steps == 0:
-            raise ValueError(f"an epoch of {size} samples holds no full batch of {c.batch_size} x {world} processes")
+            raise ValueError(f"an epoch of {size} samples holds no full batch of {c.batch_size}")
         return steps
 
     def batches(self):
@@ -300,16 +329,16 @@ class Trainer:
             from .procedural import generate
 
             for position in range(self.position, steps):
-                first = (self.epoch * steps + position) * c.batch_size * p.world_size + p.rank * c.batch_size
-                seeds = [_training_seed(c.seed, first + i) for i in range(c.batch_size)]
-                scene = generate(seeds, *c.crop, max_disp=c.max_disp, device=p.device)
-                yield _augment_batch(scene, c.seed, self.epoch, first, self.schedule.occlusion_patch_probability)
+                numbers = scene_numbers(self.epoch * steps + position, c.batch_size, p.rank, p.world_size)
+                scene = generate([_training_seed(c.seed, n) for n in numbers], *c.crop, max_disp=c.max_disp,
+                                 device=p.device)
+                yield _augment_batch(scene, c.seed, self.epoch, numbers[0], self.schedule.occlusion_patch_probability)
             return
         sampler = torch.utils.data.DistributedSampler(self.train_set, p.world_size, p.rank, shuffle=True,
                                                       seed=c.seed, drop_last=True)
         sampler.set_epoch(self.epoch)
-        indices = list(sampler)[self.position * c.batch_size:steps * c.batch_size]
-        loader = torch.utils.data.DataLoader(self.train_set, batch_size=c.batch_size,
+        indices = list(sampler)[self.position * self.batch:steps * self.batch]
+        loader = torch.utils.data.DataLoader(self.train_set, batch_size=self.batch,
                                              sampler=[(self.epoch, i) for i in indices],
                                              num_workers=c.workers, drop_last=True,
                                              pin_memory=p.device.type == "cuda")
@@ -332,39 +361,46 @@ class Trainer:
     # -- validation
     @torch.no_grad()
     def validate(self) -> dict:
+        """EPE, D1 and bad-2.0 over 0 < gt < max_disp, the mean over the held-out images. Every
+        process scores its share; the means are over all of them."""
         c = self.config
         self.model.eval()
-        epe, d1, bad2 = [], [], []
+        scores = []
         try:
             for est, gt in self._validation_pairs():
                 mask = valid_mask(gt, c.max_disp)
-                if not mask.any():
-                    continue
-                epe.append(end_point_error(est, gt, mask).item())
-                d1.append(d1_error(est, gt, mask).item())
-                bad2.append(bad_pixel_rate(est, gt, mask, 2.0).item())
+                if mask.any():
+                    scores.append((end_point_error(est, gt, mask).item(), d1_error(est, gt, mask).item(),
+                                   bad_pixel_rate(est, gt, mask, 2.0).item()))
         finally:
             self.model.train()
-        return {"val_epe": float(np.mean(epe)), "val_d1": 100 * float(np.mean(d1)),
-                "val_bad2": 100 * float(np.mean(bad2)), "val_images": len(epe)}
+        if self.process.world_size > 1:
+            everyone = [None] * self.process.world_size
+            dist.all_gather_object(everyone, scores)
+            scores = [s for share in everyone for s in share]
+        if not scores:
+            return {"val_images": 0}
+        epe, d1, bad2 = np.mean(scores, axis=0)
+        return {"val_epe": float(epe), "val_d1": 100 * float(d1), "val_bad2": 100 * float(bad2),
+                "val_images": len(scores)}
 
     def _validation_pairs(self):
-        c, device = self.config, self.process.device
+        c, p = self.config, self.process
         if c.dataset == "procedural":
             from .procedural import generate
 
             crop = c.val_crop or c.crop
-            for start in range(0, c.val_size, c.batch_size):
-                seeds = [_validation_seed(c.seed, i) for i in range(start, min(start + c.batch_size, c.val_size))]
-                scene = generate(seeds, *crop, max_disp=c.max_disp, device=device)
-                with torch.autocast(device.type, dtype=torch.bfloat16, enabled=c.bf16):
+            mine = list(range(p.rank, c.val_size, p.world_size))
+            for start in range(0, len(mine), self.batch):
+                seeds = [_validation_seed(c.seed, i) for i in mine[start:start + self.batch]]
+                scene = generate(seeds, *crop, max_disp=c.max_disp, device=p.device)
+                with torch.autocast(p.device.type, dtype=torch.bfloat16, enabled=c.bf16):
                     est = self.model(normalize(scene["left"]), normalize(scene["right"]))
-                for e, g in zip(est.float(), scene["disparity"]):
-                    yield e, g
+                yield from zip(est.float(), scene["disparity"])
             return
         from .datasets import load_sample
 
-        for sample in self.val_samples:
+        for sample in self.val_samples[p.rank::p.world_size]:
             data = load_sample(sample)
             est = predict(self.model, data["left"], data["right"])
             yield torch.from_numpy(est), torch.from_numpy(data["disparity"])
@@ -373,12 +409,13 @@ class Trainer:
     def state(self) -> dict:
         return {
             "config": dataclasses.asdict(self.config),
+            "world_size": self.process.world_size,
             "model_config": self.model.config.to_dict(),
             "model": self.model.state_dict(),
             "optimizer": self.optimizer.state_dict(),
             "scheduler": self.scheduler.state_dict(),
             "step": self.step, "epoch": self.epoch, "position": self.position,
-            "best_epe": self.best_epe, "history": self.history,
+            "best_epe": self.best_epe, "history": self.history, "pending_losses": self.pending_losses,
             "rng": {"torch": torch.get_rng_state(), "numpy": np.random.get_state(), "python": random.getstate(),
                     "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else None},
         }
@@ -388,26 +425,29 @@ class Trainer:
             with io.atomic_output(self.output / STATE_FILE) as f:
                 torch.save(self.state(), f)
 
-    def load_state(self) -> bool:
+    def load_state(self) -> None:
         path = self.output / STATE_FILE
         if not path.is_file():
-            return False
+            raise ValueError(f"--resume: no {STATE_FILE} in {self.output}")
         state = torch.load(path, map_location="cpu", weights_only=False)
-        if state["model_config"] != self.model.config.to_dict():
-            raise ValueError(f"{path} holds a {DCVSMNetConfig.from_dict(state['model_config']).name} run, "
-                             f"not {self.model.config.name}")
+        saved = {**state["config"], "world_size": state["world_size"]}
+        wanted = {**dataclasses.asdict(self.config), "world_size": self.process.world_size}
+        differ = [f"{k} {_plain(saved.get(k))} -> {_plain(wanted[k])}" for k in RUN_DEFINING + ("world_size",)
+                  if _plain(saved.get(k)) != _plain(wanted[k])]
+        if differ:
+            raise ValueError(f"--resume: {path} is another run ({'; '.join(differ)})")
         self.model.load_state_dict(state["model"])
         self.optimizer.load_state_dict(state["optimizer"])
         self.scheduler.load_state_dict(state["scheduler"])
         self.step, self.epoch, self.position = state["step"], state["epoch"], state["position"]
         self.best_epe, self.history = state["best_epe"], state["history"]
+        self.pending_losses = state["pending_losses"]
         rng = state["rng"]
         torch.set_rng_state(rng["torch"])
         np.random.set_state(rng["numpy"])
         random.setstate(rng["python"])
         if rng["cuda"] is not None and torch.cuda.is_available() and len(rng["cuda"]) == torch.cuda.device_count():
             torch.cuda.set_rng_state_all(rng["cuda"])
-        return True
 
     # -- logging
     def log(self, record: dict) -> None:
@@ -419,7 +459,8 @@ class Trainer:
             f.write(json.dumps(record) + "\n")
 
     def _rewrite_log(self) -> None:
-        """On resume, the log is what the checkpoint saw: lines a killed run wrote after it are dropped."""
+        """The log as the checkpoint saw it: on resume, lines a killed run wrote after its last
+        checkpoint are dropped; a new run starts an empty log."""
         if self.process.is_main:
             with io.atomic_output(self.output / LOG_FILE, "w") as f:
                 f.writelines(json.dumps(r) + "\n" for r in self.history)
@@ -427,34 +468,32 @@ class Trainer:
     # -- the run
     def run(self) -> dict:
         c = self.config
-        if self.process.is_main:
-            self.output.mkdir(parents=True, exist_ok=True)
+        self.output.mkdir(parents=True, exist_ok=True)
         if c.resume:
-            if not self.load_state():
-                raise ValueError(f"--resume: no {STATE_FILE} in {self.output}")
-            self._rewrite_log()
-        elif self.process.is_main and (self.output / STATE_FILE).exists():
+            self.load_state()
+        elif (self.output / STATE_FILE).exists():  # every process looks, so that all stop
             raise ValueError(f"{self.output} holds a run already: pass --resume to continue it "
                              "or choose another --output-dir")
+        self._rewrite_log()
         steps = self.steps_per_epoch()
-        losses: list[float] = []
         clock, samples = time.perf_counter(), 0
         deadline = time.monotonic() + 60 * c.max_minutes if c.max_minutes else math.inf
         while self.epoch < self.schedule.epochs:
+            if c.max_steps is not None and self.step >= c.max_steps:
+                return self._finish(stopped=True)
             bar = _progress(steps, self.position, f"epoch {self.epoch}") if self.process.is_main else None
             for batch in self.batches():
                 loss = self.train_step(batch)
                 self.step += 1
                 self.position += 1
-                losses.append(loss)
-                samples += c.batch_size * self.process.world_size
+                self.pending_losses.append(loss)
+                samples += c.batch_size
                 if bar:
                     bar(loss)
                 if self.step % c.log_every == 0:
-                    seconds = time.perf_counter() - clock
-                    self.log({"loss": float(np.mean(losses)), "lr": self.optimizer.param_groups[0]["lr"],
-                              "samples_per_s": samples / seconds})
-                    losses, clock, samples = [], time.perf_counter(), 0
+                    self.log({"loss": float(np.mean(self.pending_losses)), "lr": self.optimizer.param_groups[0]["lr"],
+                              "samples_per_s": samples / (time.perf_counter() - clock)})
+                    self.pending_losses, clock, samples = [], time.perf_counter(), 0
                 if self.step % c.checkpoint_every == 0:
                     self.save_state()
                 out_of_time = self._any_process(time.monotonic() > deadline)
@@ -478,14 +517,14 @@ class Trainer:
         return bool(value.item())
 
     def _validate_and_keep_best(self) -> None:
-        if not self.process.is_main:
-            return
-        metrics = self.validate()
-        self.log(metrics)
-        if metrics["val_epe"] < self.best_epe:
-            self.best_epe = metrics["val_epe"]
-            save_checkpoint(self.model, self.output / BEST_FILE, step=self.step, epoch=self.epoch, **metrics)
-        plot_curves(self.history, self.output / CURVES_FILE)
+        if self.config.dataset == "procedural" or self.val_samples:
+            metrics = self.validate()
+            self.log(metrics)
+            if self.process.is_main and metrics.get("val_epe", math.inf) < self.best_epe:
+                self.best_epe = metrics["val_epe"]
+                save_checkpoint(self.model, self.output / BEST_FILE, step=self.step, epoch=self.epoch, **metrics)
+        if self.process.is_main:
+            plot_curves(self.history, self.output / CURVES_FILE)
 
     def _finish(self, stopped: bool) -> dict:
         summary = {"step": self.step, "epoch": self.epoch, "stopped_early": stopped}
@@ -497,12 +536,25 @@ class Trainer:
         return summary
 
 
+def _plain(value):
+    """Config values as JSON would hold them (tuples and lists alike)."""
+    return json.loads(json.dumps(value))
+
+
 def _replica_difference(model: torch.nn.Module) -> float:
     """The largest |difference| between any replica's parameters and rank 0's."""
     flat = torch.cat([p.detach().reshape(-1).float() for p in model.parameters()])
     gathered = [torch.empty_like(flat) for _ in range(dist.get_world_size())]
     dist.all_gather(gathered, flat)
     return max((g - gathered[0]).abs().max().item() for g in gathered)
+
+
+def scene_numbers(step: int, batch_size: int, rank: int, world_size: int) -> range:
+    """The procedural scenes of this process at a step: the step's batch_size scenes in order, each
+    process its contiguous share."""
+    share = batch_size // world_size
+    first = step * batch_size + rank * share
+    return range(first, first + share)
 
 
 def _training_seed(seed: int, index: int) -> int:
@@ -525,16 +577,6 @@ def _augment_batch(scene: dict, seed: int, epoch: int, first: int, patch_probabi
         rights.append(occlusion_patch(views[1], generator, patch_probability))
     return {"left": normalize(torch.stack(lefts)), "right": normalize(torch.stack(rights)),
             "disparity": scene["disparity"]}
-
-
-def _kitti_layout(root: str) -> str:
-    root = pathlib.Path(root)
-    training = root / "training" if (root / "training").is_dir() else root
-    if (training / "image_2").is_dir():
-        return "kitti2015"
-    if (training / "colored_0").is_dir():
-        return "kitti2012"
-    raise ValueError(f"{root}: neither a KITTI 2015 (training/image_2) nor a KITTI 2012 (training/colored_0) folder")
 
 
 def _progress(total: int, done: int, label: str):
@@ -585,9 +627,8 @@ def plot_curves(history: list[dict], path) -> None:
 
 def train(config: TrainConfig) -> dict:
     """Run (or resume) a training run; returns a summary (steps done, replica agreement under DDP)."""
-    trainer = Trainer(config)
     try:
-        return trainer.run()
+        return Trainer(config).run()
     finally:
         if dist.is_initialized():
             dist.destroy_process_group()
