@@ -3,10 +3,16 @@
 from .backend import OpSet, get_ops
 from .checkpoint import load_checkpoint, save_checkpoint
 from .config import VARIANTS, DCVSMNetConfig, get_variant
+from .datasets import list_samples, load_sample
+from .evaluate import evaluate
+from .export import export_onnx
+from .fast import FastDCVSMNet, optimize_for_inference
 from .inference import predict
 from .losses import disparity_loss
 from .metrics import bad_pixel_rate, d1_error, end_point_error, valid_mask
 from .model import DCVSMNet
+from .pretrained import has_pretrained, load_pretrained
+from .train import TrainConfig, train
 
 __all__ = [
     "DCVSMNet",
@@ -18,6 +24,16 @@ __all__ = [
     "load_checkpoint",
     "save_checkpoint",
     "predict",
+    "load_pretrained",
+    "has_pretrained",
+    "list_samples",
+    "load_sample",
+    "evaluate",
+    "export_onnx",
+    "optimize_for_inference",
+    "FastDCVSMNet",
+    "TrainConfig",
+    "train",
     "disparity_loss",
     "valid_mask",
     "end_point_error",

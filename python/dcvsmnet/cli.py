@@ -8,6 +8,7 @@ output is kept unless --overwrite is given.
 from __future__ import annotations
 
 import argparse
+import copy
 import glob
 import math
 import os
@@ -56,11 +57,16 @@ def build_model(args) -> DCVSMNet:
         torch.manual_seed(0)
         model = DCVSMNet.from_config(config)
     model = model.eval().to(device)
-    if args.half:
-        if device.type != "cuda":
-            raise UsageError("--half needs --device cuda")
-        model = model.half()
-    return model
+    if args.half and device.type != "cuda":
+        raise UsageError("--half needs --device cuda")
+    if getattr(args, "fast", False):
+        from .fast import optimize_for_inference
+
+        dtype = torch.bfloat16 if args.bf16 else torch.float16 if args.half else torch.float32
+        return optimize_for_inference(model, dtype=dtype)
+    if getattr(args, "bf16", False):
+        raise UsageError("--bf16 needs --fast")
+    return model.half() if args.half else model
 
 
 def add_model_options(parser: argparse.ArgumentParser) -> None:
@@ -71,6 +77,14 @@ def add_model_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--max-disp", type=int, default=192, help="disparity range, a multiple of 32")
     parser.add_argument("--device", default="cpu", help="cpu or cuda")
     parser.add_argument("--half", action="store_true", help="run in float16 (CUDA only)")
+
+
+def add_fast_options(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--fast", action="store_true",
+                        help="the fast inference path (dcvsmnet.optimize_for_inference): BatchNorm folded, "
+                             "channels-last, CUDA graphs on the GPU, oneDNN on the CPU; same disparities up to rounding")
+    parser.add_argument("--bf16", action="store_true", help="with --fast: bfloat16 convolutions (GPU, or a CPU "
+                                                            "with AMX/avx512-bf16); much faster, less exact")
 
 
 # ---- pictures ----------------------------------------------------------------------------------------
@@ -266,17 +280,31 @@ def bench(args) -> int:
     except ImportError as error:
         raise UsageError(str(error)) from None
 
-    model = build_model(args)
+    if args.bf16 and not args.fast:
+        raise UsageError("--bf16 needs --fast")
+    model = build_model(argparse.Namespace(**{**vars(args), "fast": False, "bf16": False}))
     param = next(model.parameters())
     generator = torch.Generator().manual_seed(0)
     left, right = (torch.randn(args.batch_size, 3, args.height, args.width, generator=generator)
                    .to(param.device, param.dtype) for _ in range(2))
-    rows = []
+    candidates = []
     for ops in op_sets:
         model.ops = ops  # the same weights on another implementation of the six fused ops
-        seconds = _time_forward(model, left, right, repeats, warmup)
+        candidates.append((ops.name, model))
+        model = copy.copy(model)
+    if args.fast:
+        from .fast import optimize_for_inference
+
+        dtype = torch.bfloat16 if args.bf16 else torch.float16 if args.half else torch.float32
+        model.ops = get_ops("ext")
+        candidates.append((f"fast {str(dtype).removeprefix('torch.')}",
+                           optimize_for_inference(copy.deepcopy(model).float(), dtype=dtype)))
+    rows = []
+    for name, candidate in candidates:
+        seconds = _time_forward(candidate, left.float() if name.startswith("fast") else left,
+                                right.float() if name.startswith("fast") else right, repeats, warmup)
         median = statistics.median(seconds)
-        rows.append([ops.name, f"{1000 * median:.1f}", f"{1000 * min(seconds):.1f}",
+        rows.append([name, f"{1000 * median:.1f}", f"{1000 * min(seconds):.1f}",
                      f"{args.batch_size / median:.2f}"])
     print(f"DCVSMNet {model.config.name}: forward (eval, no_grad), batch {args.batch_size} at "
           f"{args.height}x{args.width}, {str(param.dtype).removeprefix('torch.')}, "
@@ -428,6 +456,7 @@ def make_parser() -> argparse.ArgumentParser:
     p.add_argument("-o", "--output", default=".", help="folder for dcvsm_demo.png (default: here)")
     p.add_argument("--overwrite", action="store_true")
     add_model_options(p)
+    add_fast_options(p)
     p.set_defaults(run=demo)
 
     p = sub.add_parser("infer", help="disparity maps for one pair or many")
@@ -440,6 +469,7 @@ def make_parser() -> argparse.ArgumentParser:
     p.add_argument("--batch-size", type=int, default=1)
     p.add_argument("--overwrite", action="store_true")
     add_model_options(p)
+    add_fast_options(p)
     p.set_defaults(run=infer)
 
     p = sub.add_parser("eval", help="the paper's metrics on a benchmark: a table, a per-image CSV, a summary JSON",
@@ -457,6 +487,7 @@ def make_parser() -> argparse.ArgumentParser:
     p.add_argument("--limit", type=int, help="only the first N samples (sorted by name)")
     p.add_argument("--overwrite", action="store_true")
     add_model_options(p)
+    add_fast_options(p)
     p.set_defaults(run=evaluate_command)
 
     p = sub.add_parser("bench", help="time the network's forward at one size on this machine",
@@ -470,6 +501,7 @@ def make_parser() -> argparse.ArgumentParser:
     p.add_argument("--ops", default="ext,reference",
                    help="implementations of the fused ops to time, comma separated (default ext,reference)")
     add_model_options(p)
+    add_fast_options(p)
     p.set_defaults(run=bench)
 
     p = sub.add_parser("export", help="write the network as an ONNX file for one input size",

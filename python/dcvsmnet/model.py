@@ -9,7 +9,7 @@ from .aggregation import CostBranch
 from .backend import OpSet, get_ops
 from .blocks import Conv3d, ConvBnAct
 from .config import DCVSMNetConfig
-from .features import FeatureExtractor
+from .features import FeatureExtractor, Features
 from .head import ContextNet, regress
 
 INPUT_STRIDE = 32  # 4 (features) x 8 (the hourglass's three stride-2 stages)
@@ -41,6 +41,10 @@ class DCVSMNet(nn.Module):
         self.cost_agg = ConvBnAct(1, 1, (1, 5, 5), dims=3)
         self.context = ContextNet()
         self.onednn = False
+        # Eval only: left and right through the feature extractor as one batch of 2B (one call of each
+        # layer instead of two; in train mode BatchNorm would pool both views' statistics). The fast
+        # path (`dcvsmnet.fast`) turns it on; off, the network is the authors' call for call.
+        self.batch_views = False
 
     @classmethod
     def from_config(cls, config: DCVSMNetConfig, ops: str | OpSet = "ext") -> "DCVSMNet":
@@ -50,7 +54,7 @@ class DCVSMNet(nn.Module):
         _check_images(left, right)
         if self.onednn and left.device.type == "cpu":  # oneDNN's 2-D convolutions prefer NHWC
             left, right = (t.contiguous(memory_format=torch.channels_last) for t in (left, right))
-        features_left, features_right = self.features(left), self.features(right)
+        features_left, features_right = self._features(left, right)
         levels = self.config.max_disp // 4
         cost, upper = None, None
         for branch in self.branches:
@@ -59,6 +63,13 @@ class DCVSMNet(nn.Module):
         weights = self.context(left, features_left.compressed)
         full, quarter = regress(self.ops, self.cost_agg(cost), weights)
         return (full, quarter) if self.training else full
+
+    def _features(self, left: torch.Tensor, right: torch.Tensor) -> tuple[Features, Features]:
+        if not self.batch_views or self.training:
+            return self.features(left), self.features(right)
+        both = self.features(torch.cat((left, right)))
+        b = left.shape[0]
+        return Features(*(t[:b] for t in both)), Features(*(t[b:] for t in both))
 
     def use_onednn(self, enabled: bool = True) -> "DCVSMNet":
         """CPU speed-up: every 3-D convolution on oneDNN, all convolutions in channels-last layouts.

@@ -1,0 +1,364 @@
+"""The fast inference path: `optimize_for_inference(model)` -> a module that computes the same disparity.
+
+What it changes, in a deep copy (the model passed in is left as it is):
+- BatchNorm folded into the convolution before it (eval statistics), so no normalisation kernels run;
+- the fused ops of `dcvsm_ext` (`ops="ext"`) instead of the authors' Python loops;
+- left and right through the feature extractor as one batch (`DCVSMNet.batch_views`);
+- channels-last weights and inputs (NHWC / NDHWC end to end: cuDNN and oneDNN run their native
+  layout and no tensor is transposed around a convolution), in-place activations;
+- CUDA: cuDNN autotuning, and one CUDA graph per input shape, captured on the first call of that shape
+  (launch overhead gone); CPU: every convolution on oneDNN (`DCVSMNet.use_onednn`), with its bias
+  and activation applied inside the oneDNN call;
+- optionally bfloat16 (CUDA and CPU with AMX / avx512-bf16) or float16 (CUDA) convolutions under
+  autocast, with the top-k regression and the upsampling kept in float32.
+
+In float32 it computes the eager network's disparity up to float32 rounding; in float64 to ~1e-12.
+Rounding can still flip a top-2 choice where two costs are nearly equal (random weights have many
+such pixels, trained ones few).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import copy
+import dataclasses
+import warnings
+
+import torch
+from torch import nn
+
+from .backend import OpSet, get_ops
+from .blocks import ConvBnAct
+from .model import INPUT_STRIDE, DCVSMNet, _check_images
+
+DTYPES = (torch.float32, torch.float64, torch.bfloat16, torch.float16)
+_LOW_PRECISION = (torch.bfloat16, torch.float16)
+_CPU_OP_DTYPES = (torch.float32, torch.float64)  # what the CPU kernels of dcvsm_ext take
+
+
+# ---- BatchNorm folding ----------------------------------------------------------------------------
+
+def fold_batchnorm(module: nn.Module) -> nn.Module:
+    """In place: every BatchNorm that directly follows a convolution (plain or transposed) inside an
+    nn.Sequential is folded into that convolution's weight and bias with its running statistics,
+    and removed. For eval mode only. Returns `module`.
+
+    bn(conv(x)) = conv'(x) with w' = w * s, b' = (b - mean) * s + beta, s = gamma / sqrt(var + eps),
+    s along the output channels (dim 0 of a conv weight [out, in/g, ...], dim 1 of a transposed
+    conv weight [in, out/g, ...]).
+    """
+    for seq in list(module.modules()):
+        if not isinstance(seq, nn.Sequential):
+            continue
+        names = list(seq._modules)
+        for prev, name in zip(names, names[1:]):
+            conv, bn = seq._modules.get(prev), seq._modules[name]  # prev is gone if it was a folded bn
+            if isinstance(conv, nn.modules.conv._ConvNd) and _foldable(bn):
+                _fold_into(conv, bn)
+                del seq._modules[name]
+    return module
+
+
+def _foldable(bn) -> bool:
+    # Without running statistics BatchNorm normalises by the batch even in eval mode: nothing to fold.
+    return isinstance(bn, nn.modules.batchnorm._BatchNorm) and bn.running_mean is not None
+
+
+@torch.no_grad()
+def _fold_into(conv: nn.modules.conv._ConvNd, bn: nn.modules.batchnorm._BatchNorm) -> None:
+    assert bn.num_features == conv.out_channels, (conv, bn)
+    f64 = dict(dtype=torch.float64)
+    scale = bn.running_var.to(**f64).add(bn.eps).rsqrt()
+    if bn.weight is not None:
+        scale = scale * bn.weight.to(**f64)
+    shift = -bn.running_mean.to(**f64) * scale
+    if bn.bias is not None:
+        shift = shift + bn.bias.to(**f64)
+    weight = conv.weight.to(**f64)
+    k = weight.dim() - 2
+    if conv.transposed:
+        g = conv.groups
+        folded = (weight.reshape(g, -1, conv.out_channels // g, *weight.shape[2:])
+                  * scale.reshape(g, 1, -1, *(1,) * k)).reshape(weight.shape)
+    else:
+        folded = weight * scale.reshape(-1, 1, *(1,) * k)
+    bias = shift if conv.bias is None else conv.bias.to(**f64) * scale + shift
+    conv.weight = nn.Parameter(folded.to(conv.weight.dtype), requires_grad=False)
+    conv.bias = nn.Parameter(bias.to(conv.weight.dtype), requires_grad=False)
+
+
+# ---- CPU: convolution and activation in one oneDNN call -------------------------------------------
+
+def _has_onednn_fusion() -> bool:
+    return torch.backends.mkldnn.is_available() and hasattr(torch.ops.mkldnn, "_convolution_pointwise")
+
+
+class _OneDNNConvAct(nn.Module):
+    """A folded ConvBnAct (plain 2-D or 3-D convolution, then its activation if any) as one oneDNN
+    call that applies bias and activation while the output is in cache: the op inductor uses on the
+    CPU. Elsewhere (another device, float64) it runs the two modules.
+
+    x: Tensor[B, C_in, (D,) H, W] -> Tensor[B, C_out, (D',) H', W'], channels-last
+    """
+
+    def __init__(self, conv: nn.modules.conv._ConvNd, act: nn.Module | None) -> None:
+        super().__init__()
+        assert not conv.transposed and conv.padding_mode == "zeros", conv
+        self.conv, self.act = conv, act
+        if act is None:
+            self.attr, self.scalars = "none", []
+        elif isinstance(act, nn.LeakyReLU):
+            self.attr, self.scalars = "leaky_relu", [act.negative_slope]
+        else:
+            assert isinstance(act, nn.ReLU), act
+            self.attr, self.scalars = "relu", []
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        c = self.conv
+        if x.device.type != "cpu" or c.weight.dtype not in (torch.float32, torch.bfloat16):
+            return c(x) if self.act is None else self.act(c(x))
+        # The op is not on autocast's lists: inputs take the weights' dtype here, as autocast would.
+        x = x.to(dtype=c.weight.dtype, memory_format=torch.channels_last if x.dim() == 4 else torch.channels_last_3d)
+        return torch.ops.mkldnn._convolution_pointwise(x, c.weight, c.bias, list(c.padding), list(c.stride),
+                                                       list(c.dilation), c.groups, self.attr, self.scalars, "")
+
+
+def _fuse_conv_activations(net: nn.Module) -> None:
+    """In place: every folded ConvBnAct with a plain convolution becomes a `_OneDNNConvAct`."""
+    for parent in list(net.modules()):
+        for name, child in list(parent.named_children()):
+            if isinstance(child, ConvBnAct) and "bn" not in child._modules and not child.conv.transposed:
+                setattr(parent, name, _OneDNNConvAct(child.conv, child._modules.get("act")))
+
+
+# ---- the fast module ------------------------------------------------------------------------------
+
+def _as_float32(t: torch.Tensor) -> torch.Tensor:
+    return t.float() if t.dtype in _LOW_PRECISION else t
+
+
+def _volume_op(op):
+    """A cost-volume op that takes low-precision features on the CPU too (its kernels take float32)."""
+    def run(left, right, *args):
+        if left.device.type == "cpu" and left.dtype not in _CPU_OP_DTYPES:
+            left, right = left.float(), right.float()
+        return op(left, right, *args)
+    return run
+
+
+def _mixed_precision_ops(ops: OpSet) -> OpSet:
+    """`ops` for bfloat16/float16 networks: the volumes in the features' precision (float32 on the
+    CPU), the top-k regression and the upsampling in float32: a bfloat16 disparity has 8 significant
+    bits (a quarter-resolution disparity of 40 would step by 0.25 px)."""
+    return dataclasses.replace(
+        ops,
+        name=f"{ops.name}+mixed",
+        **{name: _volume_op(getattr(ops, name))
+           for name in ("gwc_volume", "gwc_subtract_volume", "norm_correlation_volume", "concat_volume")},
+        topk_regression=lambda cost, k=2: ops.topk_regression(_as_float32(cost), k),
+        context_upsample=lambda disparity, weights: ops.context_upsample(_as_float32(disparity),
+                                                                         _as_float32(weights)),
+    )
+
+
+def _precision_state() -> tuple:
+    """The switches cuDNN picks its kernels by: a CUDA graph keeps the kernels of its capture, so a
+    change of these (TF32 on or off, say) needs another graph."""
+    cudnn = torch.backends.cudnn
+    conv = getattr(cudnn, "conv", None)
+    if conv is not None and hasattr(conv, "fp32_precision"):  # torch >= 2.9; the legacy flags set these
+        tf32 = (getattr(torch.backends, "fp32_precision", None), getattr(cudnn, "fp32_precision", None),
+                conv.fp32_precision)
+    else:
+        tf32 = (cudnn.allow_tf32,)
+    return (*tf32, cudnn.enabled, cudnn.deterministic)
+
+
+@contextlib.contextmanager
+def _cudnn_benchmark():
+    """cuDNN autotuning for the shapes of this call (the choice is cached per shape by cuDNN)."""
+    before = torch.backends.cudnn.benchmark
+    torch.backends.cudnn.benchmark = True
+    try:
+        yield
+    finally:
+        torch.backends.cudnn.benchmark = before
+
+
+class _Graph:
+    """One CUDA graph of fn(left, right) at one input shape. A call copies the inputs into the
+    graph's own input buffers, replays it and returns a copy of its output buffer."""
+
+    WARMUP = 3  # cuDNN autotunes on the first call; capture needs every library loaded
+
+    def __init__(self, fn, left: torch.Tensor, right: torch.Tensor) -> None:
+        self.device = left.device
+        with torch.cuda.device(self.device):
+            self.left, self.right = left.clone(), right.clone()
+            stream = torch.cuda.Stream()
+            stream.wait_stream(torch.cuda.current_stream())
+            with torch.cuda.stream(stream):  # warm-up off the current stream, as capture wants
+                for _ in range(self.WARMUP):
+                    fn(self.left, self.right)
+            torch.cuda.current_stream().wait_stream(stream)
+            self.graph = torch.cuda.CUDAGraph()
+            # thread_local: CUDA calls of other threads (a data loader's pinned memory) don't break it.
+            with torch.cuda.graph(self.graph, capture_error_mode="thread_local"):
+                self.out = fn(self.left, self.right)
+
+    def __call__(self, left: torch.Tensor, right: torch.Tensor) -> torch.Tensor:
+        with torch.cuda.device(self.device):
+            self.left.copy_(left)
+            self.right.copy_(right)
+            self.graph.replay()
+            return self.out.clone()
+
+
+class FastDCVSMNet(nn.Module):
+    """An eval-only DCVSMNet for inference, made by `optimize_for_inference`.
+
+    forward(left, right): normalised images Tensor[B, 3, H, W] (any floating dtype) on the model's
+    device, H and W multiples of 32 -> disparity Tensor[B, H, W], as `DCVSMNet.eval()`: float32
+    (float64 when made with dtype=torch.float64).
+    `dcvsmnet.predict` works with it. Attributes: `net` (the transformed DCVSMNet), `dtype` (the
+    convolutions' precision), `cuda_graphs` (may be switched off and on), `max_graphs`.
+    """
+
+    def __init__(self, net: DCVSMNet, dtype: torch.dtype, *, cuda_graphs: bool, channels_last: bool,
+                 max_graphs: int, compiled: bool) -> None:
+        super().__init__()
+        self.net = net
+        self.dtype = dtype
+        self.cuda_graphs = cuda_graphs
+        self.max_graphs = max_graphs
+        self._memory_format = torch.channels_last if channels_last else torch.contiguous_format
+        self._forward_net = torch.compile(net.forward, dynamic=False) if compiled else net.forward
+        self._graphs: dict[tuple, _Graph | None] = {}  # None: capture failed, that shape runs eagerly
+        super().train(False)
+
+    def train(self, mode: bool = True) -> "FastDCVSMNet":
+        if mode:
+            raise RuntimeError("a FastDCVSMNet is for inference only (its BatchNorm is folded away); "
+                               "train the original DCVSMNet")
+        return super().train(False)
+
+    def _apply(self, fn, *args, **kwargs):
+        self._graphs.clear()  # .to() / .cuda() move the weights the graphs read
+        return super()._apply(fn, *args, **kwargs)
+
+    @property
+    def graph_shapes(self) -> list[tuple[int, ...]]:
+        """The input shapes [B, 3, H, W] that replay a captured CUDA graph."""
+        return [key[0] for key, graph in self._graphs.items() if graph is not None]
+
+    def forward(self, left: torch.Tensor, right: torch.Tensor) -> torch.Tensor:
+        _check_images(left, right)
+        device = next(self.net.parameters()).device
+        for name, image in (("left", left), ("right", right)):
+            if image.device != device:
+                raise ValueError(f"{name} must be on the model's device {device}, got {image.device}")
+            if not image.is_floating_point():
+                raise ValueError(f"{name} must be a floating tensor of normalised images, got {image.dtype}")
+        with torch.inference_mode():
+            graph = self._graph(left, right)
+            return self._run(left, right) if graph is None else graph(left, right)
+
+    def _graph(self, left: torch.Tensor, right: torch.Tensor) -> _Graph | None:
+        if not (self.cuda_graphs and left.is_cuda) or torch.cuda.is_current_stream_capturing():
+            return None
+        key = (tuple(left.shape), left.dtype, right.dtype, left.device, _precision_state())
+        if key not in self._graphs:
+            if len(self._graphs) >= self.max_graphs:
+                return None  # a small cache: other shapes run eagerly
+            try:
+                self._graphs[key] = _Graph(self._run, left, right)
+            except RuntimeError as error:
+                warnings.warn(f"dcvsmnet: no CUDA graph for input {tuple(left.shape)}, running eagerly: {error}",
+                              RuntimeWarning, stacklevel=3)
+                self._graphs[key] = None
+        return self._graphs[key]
+
+    def _run(self, left: torch.Tensor, right: torch.Tensor) -> torch.Tensor:
+        """The network, eagerly: inputs in the weights' dtype and layout, autocast for low precision
+        (set either way, so that a caller's autocast does not change the float32 path)."""
+        weights_dtype = next(self.net.parameters()).dtype
+        left, right = (t.to(dtype=weights_dtype, memory_format=self._memory_format) for t in (left, right))
+        low = self.dtype in _LOW_PRECISION
+        autocast = torch.autocast(left.device.type, dtype=self.dtype if low else torch.bfloat16, enabled=low)
+        tuning = _cudnn_benchmark() if left.is_cuda else contextlib.nullcontext()
+        with autocast, tuning:
+            return self._forward_net(left, right).to(torch.float64 if self.dtype == torch.float64 else torch.float32)
+
+    def extra_repr(self) -> str:
+        layout = "channels_last" if self._memory_format == torch.channels_last else "contiguous"
+        return f"dtype={self.dtype}, {layout}, cuda_graphs={self.cuda_graphs}, max_graphs={self.max_graphs}"
+
+
+def _check_size(name: str, value, multiple: int = 1) -> None:
+    if isinstance(value, bool) or not isinstance(value, int) or value < 1 or value % multiple:
+        what = f"a positive multiple of {multiple}" if multiple > 1 else "a positive int"
+        raise ValueError(f"{name} must be {what}, got {value!r}")
+
+
+def optimize_for_inference(model: DCVSMNet, *, dtype: torch.dtype = torch.float32, height: int | None = None,
+                           width: int | None = None, batch_size: int | None = None, cuda_graphs: bool = True,
+                           channels_last: bool = True, max_graphs: int = 4,
+                           compile: bool = False) -> FastDCVSMNet:
+    """A fast, eval-only copy of `model` on its device (see the module docstring); `model` is untouched.
+
+    dtype: the convolutions' precision: torch.float32 (default; the eager network's result up to
+      rounding), torch.float64 (for checks), torch.bfloat16 (CUDA, or a CPU with AMX/avx512-bf16),
+      torch.float16 (CUDA). The output is float32 (float64 for float64).
+    height, width, batch_size: a static input shape (batch_size defaults to 1): on CUDA its graph is
+      captured now rather than on the first call.
+    cuda_graphs: replay one CUDA graph per input shape, up to `max_graphs` shapes (others run eagerly).
+    channels_last: NHWC / NDHWC layouts (default); False keeps PyTorch's NCHW (CUDA; on the CPU
+      oneDNN runs NHWC either way).
+    compile: also `torch.compile` the network (fuses the bias adds, activations and residual sums;
+      the first call of each shape compiles, which takes minutes). Off by default.
+    """
+    if not isinstance(model, DCVSMNet):
+        raise ValueError(f"model must be a DCVSMNet, got {type(model).__name__}")
+    if dtype not in DTYPES:
+        raise ValueError(f"dtype must be one of {', '.join(map(str, DTYPES))}, got {dtype!r}")
+    device = next(model.parameters()).device
+    if dtype == torch.float16 and device.type != "cuda":
+        raise ValueError(f"dtype=torch.float16 needs a model on a CUDA device, got {device}")
+    if dtype == torch.bfloat16 and device.type == "cuda" and not torch.cuda.is_bf16_supported():
+        raise ValueError(f"dtype=torch.bfloat16: {torch.cuda.get_device_name(device)} has no bfloat16 support")
+    if (height is None) != (width is None):
+        raise ValueError(f"height and width go together, got height={height!r}, width={width!r}")
+    if batch_size is not None and height is None:
+        raise ValueError("batch_size needs height and width")
+    if height is not None:
+        _check_size("height", height, INPUT_STRIDE)
+        _check_size("width", width, INPUT_STRIDE)
+        _check_size("batch_size", 1 if batch_size is None else batch_size)
+    for name, flag in (("cuda_graphs", cuda_graphs), ("channels_last", channels_last), ("compile", compile)):
+        if not isinstance(flag, bool):
+            raise ValueError(f"{name} must be a bool, got {flag!r}")
+    if isinstance(max_graphs, bool) or not isinstance(max_graphs, int) or max_graphs < 0:
+        raise ValueError(f"max_graphs must be an int >= 0, got {max_graphs!r}")
+
+    net = copy.deepcopy(model).eval()
+    ops = get_ops("ext")
+    net.ops = _mixed_precision_ops(ops) if dtype in _LOW_PRECISION else ops
+    fold_batchnorm(net)  # in the model's own precision, before any cast (the fold is computed in float64)
+    net.batch_views = True
+    net.use_onednn(device.type == "cpu" and dtype == torch.float32)  # oneDNN takes bfloat16 by itself
+    if device.type == "cpu" and dtype in (torch.float32, torch.bfloat16) and _has_onednn_fusion():
+        _fuse_conv_activations(net)
+    net.to(dtype)  # bfloat16/float16 weights too: autocast then casts only activations that enter as float32
+    for m in net.modules():
+        if isinstance(m, (nn.LeakyReLU, nn.ReLU)):
+            m.inplace = True  # each activation follows a convolution whose output nothing else reads
+    for p in net.parameters():
+        p.requires_grad_(False)
+        if channels_last and p.dim() in (4, 5):
+            p.data = p.data.contiguous(memory_format=torch.channels_last if p.dim() == 4 else torch.channels_last_3d)
+    fast = FastDCVSMNet(net, dtype, cuda_graphs=cuda_graphs, channels_last=channels_last,
+                        max_graphs=max_graphs, compiled=compile)
+    if height is not None and device.type == "cuda" and cuda_graphs:
+        images = torch.zeros(batch_size or 1, 3, height, width, device=device)
+        fast(images, images)
+    return fast

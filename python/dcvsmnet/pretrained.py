@@ -1,0 +1,36 @@
+"""The weights shipped in the package: `load_pretrained()`.
+
+`weights/dcvsmnet_procedural.pt` is DCVSMNet (gwc + norm correlation, 192 disparities) trained from
+scratch on our procedural scenes alone (`dcvsm train --dataset procedural`; the README says how, with
+its validation curve), stored in float16 and loaded as float32.
+"""
+
+from __future__ import annotations
+
+import pathlib
+
+from .backend import OpSet
+from .checkpoint import load_checkpoint
+from .model import DCVSMNet
+
+WEIGHTS = pathlib.Path(__file__).parent / "weights" / "dcvsmnet_procedural.pt"
+
+
+def has_pretrained() -> bool:
+    return WEIGHTS.is_file()
+
+
+def load_pretrained(max_disp: int = 192, ops: str | OpSet = "ext", device="cpu") -> DCVSMNet:
+    """The default network with the shipped weights, in eval mode, ready for `dcvsmnet.predict`.
+
+    max_disp: the disparity range to search (a multiple of 32). The weights do not depend on it (the
+    3-D convolutions slide along the disparity axis), so a smaller range is faster on small scenes.
+    """
+    if not has_pretrained():
+        raise FileNotFoundError(f"no pretrained weights in this installation ({WEIGHTS} is missing)")
+    shipped = load_checkpoint(WEIGHTS, ops=ops)
+    if max_disp == shipped.config.max_disp:
+        return shipped.to(device)
+    model = DCVSMNet(shipped.config.cost_volumes, max_disp, shipped.config.coupling_scales, ops=ops)
+    model.load_state_dict(shipped.state_dict())
+    return model.eval().to(device)

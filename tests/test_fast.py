@@ -1,0 +1,340 @@
+"""The fast inference path (`dcvsmnet.fast`): BatchNorm folding, batched views, the same disparity as
+the eager network, bfloat16, predict, argument errors; CUDA graphs where a GPU is present.
+
+Tolerances: in float64 the fast path must match the eager network to ~1e-9 px (the fold and the fused
+ops change rounding only). In float32 a random network sits on near-ties of its top-2 choice (the 2nd
+and 3rd costs of a pixel differ by ~1e-6 at 10% of the pixels), so one ulp can flip a choice: the
+float32 checks allow a few such pixels. bfloat16 changes every cost by ~0.4%, which flips many choices
+of a random network: it is checked loosely against the float64 truth.
+"""
+
+from __future__ import annotations
+
+import copy
+
+import numpy as np
+import pytest
+import torch
+from torch import nn
+
+import dcvsmnet
+from dcvsmnet import VARIANTS, DCVSMNet
+from dcvsmnet.blocks import Conv3d, ConvBnAct
+from dcvsmnet.fast import FastDCVSMNet, _OneDNNConvAct, fold_batchnorm, optimize_for_inference
+
+from conftest import devices
+from test_model import _images, _randomize_batchnorm, requires_ext
+
+pytestmark = requires_ext
+CUDA = devices()[1:]  # the "cuda" parameter, which skips itself without a GPU
+
+
+def _model(seed: int = 0, max_disp: int = 64, variant: str = "gwc_and_norm_correlation", device="cpu") -> DCVSMNet:
+    """A random eval network on the reference ops, BatchNorm statistics random too (so folding matters)."""
+    torch.manual_seed(seed)
+    config = dcvsmnet.DCVSMNetConfig(VARIANTS[variant].cost_volumes, max_disp, VARIANTS[variant].coupling_scales)
+    model = DCVSMNet.from_config(config, ops="reference").eval()
+    _randomize_batchnorm(model, seed + 100)
+    return model.to(device)
+
+
+@pytest.fixture(scope="module")
+def small_model() -> DCVSMNet:
+    """One network for the tests that only read it (optimize_for_inference copies it)."""
+    return _model(seed=17, max_disp=32)
+
+
+def _eager(model: DCVSMNet, left, right) -> torch.Tensor:
+    with torch.no_grad():
+        return model(left, right)
+
+
+# ---- BatchNorm folding ----------------------------------------------------------------------------
+
+_CONVS = [
+    (nn.Conv2d, dict(in_channels=4, out_channels=6, kernel_size=3, padding=1, bias=False), 2),
+    (nn.Conv2d, dict(in_channels=4, out_channels=6, kernel_size=3, stride=2, groups=2, bias=True), 2),
+    (nn.Conv3d, dict(in_channels=4, out_channels=6, kernel_size=(1, 3, 3), padding=(0, 1, 1), bias=False), 3),
+    (nn.ConvTranspose2d, dict(in_channels=4, out_channels=6, kernel_size=4, stride=2, padding=1, bias=False), 2),
+    (nn.ConvTranspose2d, dict(in_channels=4, out_channels=6, kernel_size=3, groups=2, bias=True), 2),
+    (nn.ConvTranspose3d, dict(in_channels=4, out_channels=6, kernel_size=4, stride=2, padding=1, bias=False), 3),
+]
+
+
+@pytest.mark.parametrize("affine", [True, False])
+@pytest.mark.parametrize("conv_cls, kwargs, dims", _CONVS)
+def test_fold_batchnorm_is_exact(conv_cls, kwargs, dims, affine):
+    torch.manual_seed(0)
+    bn = (nn.BatchNorm3d if dims == 3 else nn.BatchNorm2d)(kwargs["out_channels"], affine=affine)
+    seq = nn.Sequential(conv_cls(**kwargs), bn, nn.LeakyReLU())
+    if affine:
+        _randomize_batchnorm(seq, seed=1)
+    else:
+        bn.running_mean, bn.running_var = 0.3 * torch.randn(6), 0.5 + torch.rand(6)
+    seq.double().eval()
+    x = torch.randn(2, 4, *(5, 6, 7)[3 - dims:], dtype=torch.float64)
+    expected = seq(x)
+    folded = fold_batchnorm(copy.deepcopy(seq))
+    assert [type(m) for m in folded] == [conv_cls, nn.LeakyReLU]
+    torch.testing.assert_close(folded(x), expected, rtol=0, atol=1e-12)
+
+
+def test_fold_batchnorm_keeps_what_it_cannot_fold():
+    """A BatchNorm without running statistics normalises by the batch even in eval; one after a
+    non-convolution has nothing to fold into."""
+    batch_stats = nn.Sequential(nn.Conv2d(3, 4, 1), nn.BatchNorm2d(4, track_running_stats=False))
+    after_act = nn.Sequential(nn.Conv2d(3, 4, 1), nn.ReLU(), nn.BatchNorm2d(4))
+    for seq in (batch_stats, after_act):
+        fold_batchnorm(seq)
+        assert isinstance(seq[-1], nn.BatchNorm2d)
+
+
+@pytest.mark.parametrize("act", [nn.LeakyReLU(0.2), nn.ReLU(), None])
+@pytest.mark.parametrize("conv", [nn.Conv2d(8, 16, 3, 2, 1), Conv3d(8, 16, (1, 3, 3), 1, (0, 2, 2), dilation=(1, 2, 2))])
+def test_onednn_conv_act_is_conv_then_act(conv, act):
+    """The CPU fusion: one oneDNN call with bias and activation inside; PyTorch's own modules elsewhere."""
+    conv = copy.deepcopy(conv)  # the parameters are shared between cases
+    torch.manual_seed(0)
+    x = torch.randn(2, 8, *(6, 10, 12)[3 - conv.weight.dim() + 2:])
+    expected = conv(x) if act is None else act(conv(x))
+    fused = _OneDNNConvAct(conv, act)
+    with torch.autograd.profiler.profile() as prof:
+        got = fused(x)
+    assert "mkldnn::_convolution_pointwise" in {e.key for e in prof.key_averages()}
+    torch.testing.assert_close(got, expected, rtol=1e-5, atol=1e-5)
+    double = copy.deepcopy(fused).double()  # no float64 in oneDNN: the two modules, exactly
+    reference = double.conv(x.double())
+    assert torch.equal(double(x.double()), reference if act is None else act(reference))
+
+
+# ---- the fast network against the eager one --------------------------------------------------------
+
+@pytest.mark.parametrize("variant, size", [("gwc_and_norm_correlation", (64, 128)),
+                                           ("gwc_subtract_and_concat", (32, 64))])
+def test_fast_float64_matches_eager(variant, size):
+    """Folding, batched views, channels-last and the fused ops (vs the authors' loops) change only
+    rounding: in float64 the disparities agree to ~1e-12."""
+    model = _model(seed=1, variant=variant).double()
+    left, right = (t.double() for t in _images(1, *size, seed=2))
+    fast = optimize_for_inference(model, dtype=torch.float64)
+    out = fast(left, right)
+    assert out.dtype == torch.float64 and out.shape == (1, *size)
+    torch.testing.assert_close(out, _eager(model, left, right), rtol=0, atol=1e-9)
+
+
+def test_fast_float32_matches_eager():
+    model = _model(seed=3)
+    left, right = _images(1, 64, 128, seed=4)
+    out = optimize_for_inference(model)(left, right)
+    assert out.dtype == torch.float32 and out.shape == (1, 64, 128)
+    error = (out - _eager(model, left, right)).abs()
+    # oneDNN sums in another order; a flipped top-2 choice at a near-tie is allowed at a few pixels.
+    assert error.median() < 1e-5 and (error < 1e-4).float().mean() > 0.99, (error.median(), error.max())
+
+
+def test_bfloat16_is_close_to_float64():
+    model = _model(seed=5)
+    left, right = _images(1, 64, 128, seed=6)
+    truth = _eager(copy.deepcopy(model).double(), left.double(), right.double())
+    out = optimize_for_inference(model, dtype=torch.bfloat16)(left, right)
+    assert out.dtype == torch.float32 and torch.isfinite(out).all()
+    error = (out.double() - truth).abs()
+    # Measured: median 0.4-0.8 px, 90th percentile 2.5-3.3 px (autocast of the eager network: 0.8-1.4
+    # and 2.5-3.6); another random network is 5-13 px away (median).
+    assert error.median() < 1.5 and error.quantile(0.9) < 5, (error.median(), error.quantile(0.9))
+
+
+def test_batch_views_equal_two_calls():
+    model = _model(seed=7).double()
+    left, right = (t.double() for t in _images(2, 32, 64, seed=8))
+    separate = _eager(model, left, right)
+    model.batch_views = True
+    torch.testing.assert_close(_eager(model, left, right), separate, rtol=0, atol=1e-12)
+    # In train mode the flag is ignored: BatchNorm must see each view's own batch statistics.
+    model.train()
+    with torch.no_grad():
+        batched = model(left, right)
+        model.batch_views = False
+        for a, b in zip(batched, model(left, right)):
+            assert torch.equal(a, b)
+
+
+def test_the_model_passed_in_is_untouched():
+    model = _model(seed=9)
+    left, right = _images(1, 32, 64, seed=10)
+    state = {k: v.clone() for k, v in model.state_dict().items()}
+    before = _eager(model, left, right)
+    ops, n_modules = model.ops, len(list(model.modules()))
+    fast = optimize_for_inference(model, dtype=torch.bfloat16)
+    fast(left, right)
+    assert model.state_dict().keys() == state.keys()
+    assert all(torch.equal(v, state[k]) for k, v in model.state_dict().items())
+    assert model.ops is ops and len(list(model.modules())) == n_modules
+    assert not model.batch_views and not model.onednn and not model.training
+    assert all(p.requires_grad and p.dtype == torch.float32 and p.is_contiguous() for p in model.parameters())
+    assert torch.equal(_eager(model, left, right), before)
+
+
+def test_the_fast_network_is_transformed(small_model):
+    fast = optimize_for_inference(small_model)
+    net = fast.net
+    assert isinstance(fast, FastDCVSMNet) and net.ops.name == "ext" and net.batch_views and net.onednn
+    assert not any(isinstance(m, nn.modules.batchnorm._BatchNorm) for m in net.modules())
+    assert all(m.bias is not None for m in net.modules() if isinstance(m, nn.modules.conv._ConvNd)
+               and m not in _bare_convs(net))
+    assert all(m.inplace for m in net.modules() if isinstance(m, (nn.LeakyReLU, nn.ReLU)))
+    # CPU: every plain convolution with its activation is one oneDNN call; transposed ones stay.
+    plain = [m for m in small_model.modules() if isinstance(m, ConvBnAct) and not m.conv.transposed]
+    assert len(plain) > 90 and sum(isinstance(m, _OneDNNConvAct) for m in net.modules()) == len(plain)
+    assert all(m.conv.transposed for m in net.modules() if isinstance(m, ConvBnAct))
+    for p in net.parameters():
+        assert not p.requires_grad
+        if p.dim() in (4, 5):
+            fmt = torch.channels_last if p.dim() == 4 else torch.channels_last_3d
+            assert p.is_contiguous(memory_format=fmt)
+
+
+def _bare_convs(net: DCVSMNet) -> set:
+    """The convolutions that have no BatchNorm in the network: they keep bias=None (or their own bias)."""
+    bare = {net.features.compress[1], net.context.up_1}
+    for branch in net.branches:
+        bare.add(branch.hourglass.up[2].conv)
+        for c in branch.hourglass.coupling:
+            bare.update((c.lower[1], c.fuse[2]))
+    return bare
+
+
+def test_caller_autocast_does_not_change_float32(small_model):
+    left, right = _images(1, 32, 64, seed=13)
+    fast = optimize_for_inference(small_model)
+    plain = fast(left, right)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        assert torch.equal(fast(left, right), plain)
+
+
+def test_predict_with_the_fast_model():
+    """Images of any size (padded to 32 inside), numpy in and out, as with the eager network."""
+    model = _model(seed=14).double()
+    g = np.random.default_rng(15)
+    left, right = (g.integers(0, 256, (40, 70, 3), dtype=np.uint8) for _ in range(2))
+    expected = dcvsmnet.predict(model, left, right)
+    got = dcvsmnet.predict(optimize_for_inference(model, dtype=torch.float64), left, right)
+    assert isinstance(got, np.ndarray) and got.shape == (40, 70) and got.dtype == np.float32
+    np.testing.assert_allclose(got, expected, rtol=0, atol=1e-5)  # float32 output of both
+
+
+def test_the_fast_model_is_inference_only(small_model):
+    fast = optimize_for_inference(small_model)
+    with pytest.raises(RuntimeError, match="inference only"):
+        fast.train()
+    assert fast.eval() is fast and not fast.training
+
+
+@pytest.mark.parametrize("kwargs, match", [
+    (dict(dtype=torch.int8), "dtype must be one of"),
+    (dict(dtype=torch.float16), "float16 needs a model on a CUDA device"),
+    (dict(height=64), "height and width go together"),
+    (dict(height=64, width=100), "width must be a positive multiple of 32, got 100"),
+    (dict(height=0, width=64), "height must be a positive multiple of 32"),
+    (dict(height=64, width=64, batch_size=0), "batch_size must be a positive int, got 0"),
+    (dict(batch_size=2), "batch_size needs height and width"),
+    (dict(cuda_graphs="yes"), "cuda_graphs must be a bool"),
+    (dict(max_graphs=-1), "max_graphs must be an int >= 0"),
+])
+def test_optimize_rejects_bad_arguments(small_model, kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        optimize_for_inference(small_model, **kwargs)
+
+
+def test_optimize_rejects_other_modules(small_model):
+    with pytest.raises(ValueError, match="model must be a DCVSMNet, got Conv2d"):
+        optimize_for_inference(nn.Conv2d(3, 3, 1))
+    fast = optimize_for_inference(small_model)
+    with pytest.raises(ValueError, match="got FastDCVSMNet"):
+        optimize_for_inference(fast)
+
+
+@pytest.mark.parametrize("left, right, match", [
+    (torch.zeros(1, 3, 32, 64, dtype=torch.uint8), torch.zeros(1, 3, 32, 64, dtype=torch.uint8), "floating"),
+    (torch.zeros(1, 3, 32, 64), torch.zeros(1, 3, 32, 64, device="meta"), "right must be on the model's device cpu"),
+    (torch.zeros(1, 3, 32, 48), torch.zeros(1, 3, 32, 48), "multiples of 32"),
+    (torch.zeros(1, 3, 32, 64), torch.zeros(1, 3, 32, 96), "same shape"),
+])
+def test_forward_rejects_bad_images(small_model, left, right, match):
+    fast = optimize_for_inference(small_model)
+    with pytest.raises(ValueError, match=match):
+        fast(left, right)
+
+
+# ---- CUDA graphs (skipped without a GPU) -----------------------------------------------------------
+
+@pytest.fixture
+def no_tf32():
+    """float32 convolutions in full precision (TF32 would move every cost by ~1e-3)."""
+    before = torch.backends.cudnn.allow_tf32, torch.backends.cuda.matmul.allow_tf32
+    torch.backends.cudnn.allow_tf32 = torch.backends.cuda.matmul.allow_tf32 = False
+    yield
+    torch.backends.cudnn.allow_tf32, torch.backends.cuda.matmul.allow_tf32 = before
+
+
+@pytest.mark.parametrize("device", CUDA)
+def test_cuda_graph_replays_the_eager_fast_path(device, no_tf32):
+    model = _model(seed=20, device=device)
+    fast = optimize_for_inference(model, height=64, width=128)
+    assert fast.graph_shapes == [(1, 3, 64, 128)]  # captured by optimize_for_inference
+    for seed in (21, 22):  # fresh inputs each call: the graph must read them, not the captured ones
+        left, right = (t.to(device) for t in _images(1, 64, 128, seed=seed))
+        replayed = fast(left, right)
+        fast.cuda_graphs = False
+        eager = fast(left, right)
+        fast.cuda_graphs = True
+        torch.testing.assert_close(replayed, eager, rtol=0, atol=1e-4)
+    error = (replayed - _eager(model, left, right)).abs()
+    assert error.median() < 1e-4 and (error < 1e-3).float().mean() > 0.99
+
+
+@pytest.mark.parametrize("device", CUDA)
+def test_cuda_graph_cache(device):
+    fast = optimize_for_inference(_model(seed=23, device=device), max_graphs=2)
+    images = {s: torch.randn(s, device=device) for s in [(1, 3, 32, 64), (2, 3, 32, 64), (1, 3, 64, 64)]}
+    outputs = {s: fast(x, x) for s, x in images.items()}
+    assert fast.graph_shapes == [(1, 3, 32, 64), (2, 3, 32, 64)]  # the third shape ran eagerly
+    for s, x in images.items():
+        assert outputs[s].shape == (s[0], *s[2:])
+        torch.testing.assert_close(fast(x, x), outputs[s], rtol=0, atol=1e-4)
+    tf32 = torch.backends.cudnn.allow_tf32
+    try:
+        torch.backends.cudnn.allow_tf32 = not tf32  # another precision: the old graph would replay old kernels
+        fast(images[(1, 3, 32, 64)], images[(1, 3, 32, 64)])
+        assert len(fast._graphs) == 2  # full: ran eagerly
+    finally:
+        torch.backends.cudnn.allow_tf32 = tf32
+    fast.float()  # any move of the weights drops the graphs
+    assert fast.graph_shapes == []
+
+
+@pytest.mark.parametrize("device", CUDA)
+@pytest.mark.parametrize("dtype", [torch.bfloat16, torch.float16])
+def test_cuda_low_precision_and_predict(device, dtype):
+    model = _model(seed=24, device=device)
+    left, right = (t.to(device) for t in _images(1, 64, 128, seed=25))
+    truth = _eager(copy.deepcopy(model).double(), left.double(), right.double())
+    fast = optimize_for_inference(model, dtype=dtype)
+    out = fast(left, right)
+    assert out.dtype == torch.float32 and fast.graph_shapes == [(1, 3, 64, 128)]
+    error = (out.double() - truth).abs()
+    assert error.median() < 1.5 and error.quantile(0.9) < 5, (error.median(), error.quantile(0.9))
+    image = torch.rand(3, 50, 100, device=device)
+    assert dcvsmnet.predict(fast, image, image).shape == (50, 100)
+
+
+@pytest.mark.parametrize("device", CUDA)
+def test_cuda_compile_matches_the_eager_fast_path(device, no_tf32):
+    """compile=True (opt-in; inductor fuses the bias adds, activations and residual sums), inside
+    the CUDA graph. On the CPU it works too but compiles for ~30 s, so it is tested here only; it
+    comes last, as the slowest."""
+    model = _model(seed=26, max_disp=32, device=device)
+    left, right = (t.to(device) for t in _images(1, 32, 64, seed=27))
+    fast = optimize_for_inference(model, compile=True)
+    torch.testing.assert_close(fast(left, right), optimize_for_inference(model)(left, right), rtol=0, atol=1e-4)
+    assert fast.graph_shapes == [(1, 3, 32, 64)]
