@@ -74,9 +74,11 @@ def test_module_entry_point_runs_and_reports_errors_in_one_line(tmp_path):
 def test_demo_writes_the_picture_and_prints_metrics(tmp_path, capsys):
     code, out, err = run(["demo", "-o", str(tmp_path)] + FAST, capsys)
     assert code == 0, err
-    assert "no pretrained weights are shipped yet" in err
+    assert "weights: the shipped weights" in out
     for name in ("EPE", "bad-1.0", "bad-2.0", "bad-3.0", "D1"):
         assert name in out
+    bad2 = float(out.split("bad-2.0 ")[1].split(" %")[0])
+    assert bad2 < 18.0  # better than SGBM's 18 % (tests/test_pretrained.py); 64 disparities cover this scene
     picture = io.read_image(tmp_path / "dcvsm_demo.png")
     assert picture.shape == (1000, 1482, 3)  # 2 x 2 panels of 500 x 741
     code, _, err = run(["demo", "-o", str(tmp_path)] + FAST, capsys)

@@ -180,3 +180,13 @@ def test_two_process_gloo_ddp_keeps_replicas_identical(tmp_path):
     assert finished["step"] == 2  # 4 scenes, a batch of 2 split over 2 processes
     assert finished["replica_max_abs_diff"] == 0.0
     assert len([r for r in log if "loss" in r]) == 2  # rank 0 alone logs
+
+
+def test_bf16_mixed_precision_steps_train(tmp_path):
+    trainer = Trainer(TrainConfig("procedural", str(tmp_path), bf16=True, **TINY))
+    batch = next(trainer.batches())
+    before = [p.detach().clone() for p in trainer.model.parameters()]
+    losses = [trainer.train_step(batch) for _ in range(3)]
+    assert all(np.isfinite(losses)) and losses[-1] < losses[0], losses
+    assert all(p.dtype == torch.float32 for p in trainer.model.parameters())  # float32 master weights
+    assert any(not torch.equal(a, b) for a, b in zip(before, trainer.model.parameters()))

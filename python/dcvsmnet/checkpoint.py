@@ -140,8 +140,9 @@ def save_checkpoint(model: DCVSMNet, path: str | os.PathLike, **extra) -> None:
 
     Atomic: written to a temporary file beside `path`, then renamed over it.
     """
-    payload = {**extra, "format": FORMAT, "version": VERSION,
-               "config": model.config.to_dict(), "model": model.state_dict()}
+    # CPU tensors: a file written during GPU training loads anywhere with a plain torch.load.
+    state_dict = {k: v.detach().cpu() for k, v in model.state_dict().items()}
+    payload = {**extra, "format": FORMAT, "version": VERSION, "config": model.config.to_dict(), "model": state_dict}
     with atomic_output(path) as f:
         torch.save(payload, f)
 

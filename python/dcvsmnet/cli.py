@@ -45,11 +45,13 @@ def build_model(args) -> DCVSMNet:
     device = parse_device(args.device)
     # --cost-volumes / --max-disp name the variant: of a random network, or the one the checkpoint must hold.
     config = DCVSMNetConfig(tuple((args.cost_volumes or "gwc,norm_correlation").split(",")), args.max_disp)
+    args.weights = args.checkpoint or "the shipped weights (trained on procedural scenes only)"
     if args.checkpoint:
         model = load_checkpoint(args.checkpoint, variant=config if args.cost_volumes else None)
     elif has_pretrained() and config.cost_volumes == DCVSMNetConfig().cost_volumes:
         model = load_pretrained(max_disp=args.max_disp)
     else:
+        args.weights = "random"
         why = ("no pretrained weights are shipped yet" if not has_pretrained()
                else "the shipped weights are for gwc,norm_correlation")
         print(f"dcvsm: {why}: running a randomly initialised network ({config.name}, seed 0); "
@@ -141,7 +143,8 @@ def demo(args) -> int:
     bottom = np.hstack([colorize(disparity, vmax), colorize(error, 5.0, cv2.COLORMAP_INFERNO)])
     write_png(out, np.vstack([top, bottom]))
 
-    print(f"Middlebury Motorcycle {left.shape[1]}x{left.shape[0]} on {args.device}: {seconds:.2f} s")
+    print(f"Middlebury Motorcycle {left.shape[1]}x{left.shape[0]} on {args.device}: {seconds:.2f} s; "
+          f"weights: {args.weights}")
     print("  " + "  ".join(f"{k} {v:.2f}{' px' if k == 'EPE' else ' %'}" for k, v in metrics.items()))
     print(f"  wrote {out} (left | ground truth; prediction | error 0-5 px; disparities on one scale 0-{vmax:.0f} px)")
     return 0

@@ -30,6 +30,8 @@ class CostVolume:
     def build(self, ops: OpSet, left: Features, right: Features, levels: int) -> torch.Tensor:
         """-> Tensor[B, channels, levels, H/4, W/4]"""
         fl, fr = (left.compressed, right.compressed) if self.compressed else (left.full, right.full)
+        if fl.device.type == "cpu" and fl.dtype in (torch.bfloat16, torch.float16):
+            fl, fr = fl.float(), fr.float()  # the CPU kernels take float32/float64 (autocast hands them bf16)
         build = getattr(ops, self.op)
         return build(fl, fr, levels, NUM_GROUPS) if self.grouped else build(fl, fr, levels)
 

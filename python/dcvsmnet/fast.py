@@ -21,19 +21,17 @@ from __future__ import annotations
 
 import contextlib
 import copy
-import dataclasses
 import warnings
 
 import torch
 from torch import nn
 
-from .backend import OpSet, get_ops
+from .backend import get_ops
 from .blocks import ConvBnAct
 from .model import INPUT_STRIDE, DCVSMNet, _check_images
 
 DTYPES = (torch.float32, torch.float64, torch.bfloat16, torch.float16)
 _LOW_PRECISION = (torch.bfloat16, torch.float16)
-_CPU_OP_DTYPES = (torch.float32, torch.float64)  # what the CPU kernels of dcvsm_ext take
 
 
 # ---- BatchNorm folding ----------------------------------------------------------------------------
@@ -132,34 +130,6 @@ def _fuse_conv_activations(net: nn.Module) -> None:
 
 
 # ---- the fast module ------------------------------------------------------------------------------
-
-def _as_float32(t: torch.Tensor) -> torch.Tensor:
-    return t.float() if t.dtype in _LOW_PRECISION else t
-
-
-def _volume_op(op):
-    """A cost-volume op that takes low-precision features on the CPU too (its kernels take float32)."""
-    def run(left, right, *args):
-        if left.device.type == "cpu" and left.dtype not in _CPU_OP_DTYPES:
-            left, right = left.float(), right.float()
-        return op(left, right, *args)
-    return run
-
-
-def _mixed_precision_ops(ops: OpSet) -> OpSet:
-    """`ops` for bfloat16/float16 networks: the volumes in the features' precision (float32 on the
-    CPU), the top-k regression and the upsampling in float32: a bfloat16 disparity has 8 significant
-    bits (a quarter-resolution disparity of 40 would step by 0.25 px)."""
-    return dataclasses.replace(
-        ops,
-        name=f"{ops.name}+mixed",
-        **{name: _volume_op(getattr(ops, name))
-           for name in ("gwc_volume", "gwc_subtract_volume", "norm_correlation_volume", "concat_volume")},
-        topk_regression=lambda cost, k=2: ops.topk_regression(_as_float32(cost), k),
-        context_upsample=lambda disparity, weights: ops.context_upsample(_as_float32(disparity),
-                                                                         _as_float32(weights)),
-    )
-
 
 def _precision_state() -> tuple:
     """The switches cuDNN picks its kernels by: a CUDA graph keeps the kernels of its capture, so a
@@ -341,8 +311,7 @@ def optimize_for_inference(model: DCVSMNet, *, dtype: torch.dtype = torch.float3
         raise ValueError(f"max_graphs must be an int >= 0, got {max_graphs!r}")
 
     net = copy.deepcopy(model).eval()
-    ops = get_ops("ext")
-    net.ops = _mixed_precision_ops(ops) if dtype in _LOW_PRECISION else ops
+    net.ops = get_ops("ext")
     fold_batchnorm(net)  # in the model's own precision, before any cast (the fold is computed in float64)
     net.batch_views = True
     net.use_onednn(device.type == "cpu" and dtype == torch.float32)  # oneDNN takes bfloat16 by itself

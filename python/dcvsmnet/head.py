@@ -43,6 +43,10 @@ def regress(ops: OpSet, cost: torch.Tensor, weights: torch.Tensor) -> tuple[torc
     cost: Tensor[B, 1, D, h, w], weights: Tensor[B, 9, 4h, 4w] ->
       (full Tensor[B, 4h, 4w], quarter Tensor[B, h, w])
     """
+    if {cost.dtype, weights.dtype} & {torch.bfloat16, torch.float16}:
+        # In float32: a bfloat16 disparity has 8 significant bits (40 px would step by 0.25 px), and
+        # under autocast the cost (a convolution's) and the weights (a softmax's) differ in type.
+        cost, weights = cost.float(), weights.float()
     quarter = ops.topk_regression(cost.squeeze(1), TOP_K)  # [B, 1, h, w], in quarter-resolution pixels
     full = ops.context_upsample(quarter, weights)
     return full * 4, quarter.squeeze(1) * 4

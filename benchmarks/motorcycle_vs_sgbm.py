@@ -1,0 +1,73 @@
+"""The shipped weights against OpenCV's StereoSGBM on the Middlebury Motorcycle pair that scikit-image ships.
+
+    python benchmarks/motorcycle_vs_sgbm.py [--json OUT.json]
+
+The rule: every pixel with a finite ground truth > 0 counts, and a missing or invalid estimate
+(SGBM's "no match") counts as wrong: its disparity is taken as 0, so its error is the ground truth.
+SGBM's parameters are the issue's: numDisparities 64, blockSize 5, P1 = 8*3*25, P2 = 32*3*25,
+uniquenessRatio 10, speckleWindowSize 100, speckleRange 2, disp12MaxDiff 1, 3-way mode. This pair is
+never used for training, tuning or model selection.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+
+import numpy as np
+import torch
+
+
+def score(estimate: np.ndarray, gt: np.ndarray) -> dict:
+    counted = np.isfinite(gt) & (gt > 0)
+    estimate = np.where(np.isfinite(estimate) & (estimate >= 0), estimate, 0.0)  # invalid: wrong
+    error = np.abs(estimate - gt)[counted]
+    return {"bad-2.0": 100 * float((error > 2).mean()), "EPE": float(error.mean()),
+            "bad-1.0": 100 * float((error > 1).mean()), "pixels": int(counted.sum())}
+
+
+def sgbm(left: np.ndarray, right: np.ndarray) -> np.ndarray:
+    import cv2
+
+    matcher = cv2.StereoSGBM_create(minDisparity=0, numDisparities=64, blockSize=5, P1=8 * 3 * 25,
+                                    P2=32 * 3 * 25, disp12MaxDiff=1, uniquenessRatio=10, speckleWindowSize=100,
+                                    speckleRange=2, mode=cv2.STEREO_SGBM_MODE_SGBM_3WAY)
+    disparity = matcher.compute(left[:, :, ::-1].copy(), right[:, :, ::-1].copy()).astype(np.float32) / 16
+    return np.where(disparity < 0, np.nan, disparity)  # below minDisparity: no match
+
+
+def main() -> None:
+    from skimage.data import stereo_motorcycle
+
+    import dcvsmnet
+
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--json", help="also write the rows here")
+    args = parser.parse_args()
+    left, right, gt = stereo_motorcycle()
+    model = dcvsmnet.load_pretrained()
+    methods = {
+        "DCVSMNet, shipped weights (fp32)": lambda: dcvsmnet.predict(model, left, right),
+        "DCVSMNet, fast path bf16 (CPU)": lambda: dcvsmnet.predict(
+            dcvsmnet.optimize_for_inference(model, dtype=torch.bfloat16), left, right),
+        "OpenCV StereoSGBM (3-way)": lambda: sgbm(left, right),
+    }
+    rows = []
+    for name, run in methods.items():
+        run()  # warm-up (oneDNN primitive creation and the like)
+        start = time.perf_counter()
+        estimate = run()
+        rows.append({"method": name, **score(estimate, gt), "seconds": time.perf_counter() - start})
+    print(f"Middlebury Motorcycle (scikit-image), {left.shape[1]}x{left.shape[0]}, {rows[0]['pixels']} pixels "
+          f"with ground truth; {torch.get_num_threads()} CPU threads")
+    print("| method | bad-2.0 (%) | EPE (px) | bad-1.0 (%) | CPU time (s) |\n|---|---:|---:|---:|---:|")
+    for r in rows:
+        print(f"| {r['method']} | {r['bad-2.0']:.2f} | {r['EPE']:.2f} | {r['bad-1.0']:.2f} | {r['seconds']:.2f} |")
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(rows, f, indent=1)
+
+
+if __name__ == "__main__":
+    main()
