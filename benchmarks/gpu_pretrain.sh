@@ -3,6 +3,7 @@
 #
 #   OUT=/tmp/out MINUTES=6 bash benchmarks/gpu_pretrain.sh           (first call: measures, then trains)
 #   OUT=/tmp/out MINUTES=9 RESUME=1 bash benchmarks/gpu_pretrain.sh  (later calls: resume the run)
+#   INIT=python/dcvsmnet/weights/dcvsmnet_procedural.pt ...            (a new run from the shipped weights)
 #
 # The first call builds the extension, times a training step (fp32 and bf16, benchmarks/bench_train.py)
 # and the generator (benchmarks/bench_procedural.py), picks the precision with the most steps per second
@@ -10,8 +11,10 @@
 # (total over all calls) of training allow at the measured speed. Those choices are kept in
 # runs/pretrain/args.txt so that a resumed call trains the same run. A resumed call finds the run in
 # runs/pretrain (kept on a warm machine) or rebuilds it from the parts in transfer/ (the previous
-# call's $OUT/state, carried back). Everything comes back under $OUT: the log, the curves, the best
-# and final weights in float16 (about 8.6 MB), and the full training state split in 15 MiB parts.
+# call's $OUT state parts, carried back into transfer/). What comes back under $OUT, in few files
+# (the device returns only a handful): best_fp16.pt (the best weights in float16, about 8.8 MB),
+# run.tar.gz (log, curves, choices, benchmark timings, the training output) and state.part-* (the
+# full training state in 15 MiB parts).
 set -uo pipefail
 cd "$(dirname "$0")/.."
 OUT=${OUT:-$PWD/pretrain_out}
@@ -56,7 +59,7 @@ print(f"speed {speed} -> {'bf16' if bf16 else 'fp32'}, {steps} steps planned", f
 EOF
   cp "$RUN/args.txt" "$OUT/args.txt"
 elif [ ! -f "$RUN/train_state.pt" ]; then
-  cat transfer/train_state.pt.part-* >"$RUN/train_state.pt" && cp transfer/args.txt transfer/log.jsonl "$RUN/" \
+  cat transfer/state.part-* >"$RUN/train_state.pt" && tar -xzf transfer/run.tar.gz -C "$RUN" ./args.txt ./log.jsonl \
     || { echo "no run to resume"; exit 1; }
 fi
 cat "$RUN/args.txt"
@@ -65,21 +68,20 @@ SECONDS=0
 timeout $(( MINUTES * 60 + 90 )) "$PY" -m dcvsmnet train --dataset procedural --output-dir "$RUN" \
   --batch-size 8 --crop 256x512 --val-size 48 --val-crop 384x768 --val-every 2 \
   --checkpoint-every 300 --log-every 50 --max-minutes "$MINUTES" --device cuda \
-  $(cat "$RUN/args.txt") ${RESUME:+--resume} 2>"$OUT/train.err" | tee "$OUT/train.out"
+  $(cat "$RUN/args.txt") ${RESUME:+--resume} ${INIT:+--init "$INIT"} 2>"$RUN/train.err" | tee "$RUN/train.out"
 echo "trained for ${SECONDS}s (exit ${PIPESTATUS[0]})"
-tail -5 "$OUT/train.err"
+tail -5 "$RUN/train.err"
 
 "$PY" - "$RUN" "$OUT" <<'EOF'
 import sys, pathlib, torch
 run, out = map(pathlib.Path, sys.argv[1:])
-for name in ("best.pt", "final.pt"):
-    if (run / name).is_file():
-        data = torch.load(run / name, weights_only=True)
-        data["model"] = {k: v.half() if v.is_floating_point() else v for k, v in data["model"].items()}
-        torch.save(data, out / name.replace(".pt", "_fp16.pt"))
+if (run / "best.pt").is_file():
+    data = torch.load(run / "best.pt", weights_only=True, map_location="cpu")
+    data["model"] = {k: v.half() if v.is_floating_point() else v for k, v in data["model"].items()}
+    torch.save(data, out / "best_fp16.pt")
 EOF
-mkdir -p "$OUT/state"
-cp "$RUN/log.jsonl" "$RUN/args.txt" "$OUT/state/" 2>/dev/null
-cp "$RUN/curves.png" "$OUT/" 2>/dev/null
-[ -f "$RUN/train_state.pt" ] && split -b 15m "$RUN/train_state.pt" "$OUT/state/train_state.pt.part-"
+cp "$OUT"/*.json "$OUT"/*.log "$OUT"/env.txt "$RUN/" 2>/dev/null
+tar -czf "$OUT/run.tar.gz" -C "$RUN" --exclude '*.pt' .
+rm -f "$OUT"/*.json "$OUT"/*.log "$OUT"/env.txt "$OUT"/args.txt
+[ -f "$RUN/train_state.pt" ] && split -b 15m "$RUN/train_state.pt" "$OUT/state.part-"
 grep -E '"val_epe"' "$RUN/log.jsonl" | tail -4
