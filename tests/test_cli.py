@@ -66,7 +66,7 @@ def test_subcommand_help(command, options, capsys):
 def test_module_entry_point_runs_and_reports_errors_in_one_line(tmp_path):
     result = subprocess.run([sys.executable, "-m", "dcvsmnet", "infer", str(tmp_path / "missing.png"),
                              str(tmp_path / "missing2.png"), "-o", str(tmp_path / "out.pfm")],
-                            capture_output=True, text=True, timeout=120)
+                            capture_output=True, text=True, timeout=120, cwd=tmp_path)  # the installed package
     assert result.returncode == 2
     assert result.stderr.strip().splitlines() == [f"dcvsm: error: {tmp_path / 'missing.png'}: no such file"]
 

@@ -173,7 +173,8 @@ def test_two_process_gloo_ddp_keeps_replicas_identical(tmp_path):
                "--max-disp", "32", "--batch-size", "2", "--crop", "64x128", "--epoch-size", "4",
                "--epochs", "1", "--val-size", "1", "--workers", "0", "--device", "cpu", "--log-every", "1"]
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    result = subprocess.run(command, capture_output=True, text=True, timeout=300, env=env)
+    # From tmp_path: `-m` puts the working folder first on sys.path, and the source tree's dcvsm_ext has no build.
+    result = subprocess.run(command, capture_output=True, text=True, timeout=300, env=env, cwd=tmp_path)
     assert result.returncode == 0, result.stderr[-3000:]
     log = read_log(tmp_path)
     finished = log[-1]["finished"]
