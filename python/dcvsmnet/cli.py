@@ -42,9 +42,35 @@ class UsageError(ValueError):
 # ---- the model -------------------------------------------------------------------------------------
 
 def build_model(args) -> DCVSMNet:
+    """The network the options name: `load_model`, then the fast path (--fast) or float16 (--half)."""
+    model = load_model(args)
+    dtype = fast_dtype(args)
+    if dtype is not None:
+        from .fast import optimize_for_inference
+
+        return optimize_for_inference(model, dtype=dtype)
+    return model.half() if args.half else model
+
+
+def fast_dtype(args) -> torch.dtype | None:
+    """The fast path's precision (--fast, with --bf16 or --half), or None without --fast."""
+    if not getattr(args, "fast", False):
+        if getattr(args, "bf16", False):
+            raise UsageError("--bf16 needs --fast")
+        return None
+    return torch.bfloat16 if args.bf16 else torch.float16 if args.half else torch.float32
+
+
+def cost_volumes(args) -> tuple[str, ...]:
+    return tuple(args.cost_volumes.split(",")) if args.cost_volumes else DCVSMNetConfig().cost_volumes
+
+
+def load_model(args) -> DCVSMNet:
+    """The float32 network in eval mode on --device: --checkpoint, else the shipped weights, else a
+    random one (said on stderr). Sets args.weights to say which."""
     device = parse_device(args.device)
     # --cost-volumes / --max-disp name the variant: of a random network, or the one the checkpoint must hold.
-    config = DCVSMNetConfig(tuple((args.cost_volumes or "gwc,norm_correlation").split(",")), args.max_disp)
+    config = DCVSMNetConfig(cost_volumes(args), args.max_disp)
     args.weights = args.checkpoint or "the shipped weights (trained on procedural scenes only)"
     if args.checkpoint:
         model = load_checkpoint(args.checkpoint, variant=config if args.cost_volumes else None)
@@ -58,17 +84,9 @@ def build_model(args) -> DCVSMNet:
               "its disparities are not meaningful", file=sys.stderr)
         torch.manual_seed(0)
         model = DCVSMNet.from_config(config)
-    model = model.eval().to(device)
     if args.half and device.type != "cuda":
         raise UsageError("--half needs --device cuda")
-    if getattr(args, "fast", False):
-        from .fast import optimize_for_inference
-
-        dtype = torch.bfloat16 if args.bf16 else torch.float16 if args.half else torch.float32
-        return optimize_for_inference(model, dtype=dtype)
-    if getattr(args, "bf16", False):
-        raise UsageError("--bf16 needs --fast")
-    return model.half() if args.half else model
+    return model.eval().to(device)
 
 
 def add_model_options(parser: argparse.ArgumentParser) -> None:
@@ -103,13 +121,7 @@ def colorize(values: np.ndarray, vmax: float, colormap: int | None = None) -> np
 
 
 def write_png(path, rgb: np.ndarray) -> None:
-    import cv2
-
-    ok, data = cv2.imencode(".png", np.ascontiguousarray(rgb[:, :, ::-1]))
-    if not ok:
-        raise UsageError(f"{path}: PNG encoding failed")
-    with io.atomic_output(path) as f:
-        f.write(data.tobytes())
+    io.write_png(path, rgb[:, :, ::-1])  # OpenCV's channel order
 
 
 def check_writable(path: pathlib.Path, overwrite: bool) -> None:
@@ -261,14 +273,18 @@ def _table(header: list[str], rows: list[list[str]], align: str) -> str:
     return "\n".join([line(header), rule] + [line(r) for r in rows])
 
 
+def require_input_size(args, why: str) -> None:
+    """--height and --width: positive multiples of the network's input stride."""
+    for option, value in (("--height", args.height), ("--width", args.width)):
+        if value < INPUT_STRIDE or value % INPUT_STRIDE:
+            raise UsageError(f"{option} must be a positive multiple of {INPUT_STRIDE}, got {value} ({why})")
+
+
 # ---- bench -------------------------------------------------------------------------------------------
 
 def bench(args) -> int:
     """Time the network's forward (eval, no_grad, CUDA synchronised) on random inputs of one size."""
-    for option, value in (("--height", args.height), ("--width", args.width)):
-        if value < INPUT_STRIDE or value % INPUT_STRIDE:
-            raise UsageError(f"{option} must be a positive multiple of {INPUT_STRIDE}, got {value} "
-                             "(the network's input stride; dcvsm infer pads any size)")
+    require_input_size(args, "the network's input stride; dcvsm infer pads any size")
     device = parse_device(args.device)
     repeats = args.repeats if args.repeats is not None else (20 if device.type == "cuda" else 5)
     warmup = args.warmup if args.warmup is not None else (5 if device.type == "cuda" else 1)
@@ -283,9 +299,15 @@ def bench(args) -> int:
     except ImportError as error:
         raise UsageError(str(error)) from None
 
-    if args.bf16 and not args.fast:
-        raise UsageError("--bf16 needs --fast")
-    model = build_model(argparse.Namespace(**{**vars(args), "fast": False, "bf16": False}))
+    dtype = fast_dtype(args)
+    model = load_model(args)
+    fast = None
+    if dtype is not None:
+        from .fast import optimize_for_inference
+
+        fast = optimize_for_inference(model, dtype=dtype)  # a copy, taken before any .half()
+    if args.half:
+        model = model.half()
     param = next(model.parameters())
     generator = torch.Generator().manual_seed(0)
     left, right = (torch.randn(args.batch_size, 3, args.height, args.width, generator=generator)
@@ -295,13 +317,8 @@ def bench(args) -> int:
         model.ops = ops  # the same weights on another implementation of the six fused ops
         candidates.append((ops.name, model))
         model = copy.copy(model)
-    if args.fast:
-        from .fast import optimize_for_inference
-
-        dtype = torch.bfloat16 if args.bf16 else torch.float16 if args.half else torch.float32
-        model.ops = get_ops("ext")
-        candidates.append((f"fast {str(dtype).removeprefix('torch.')}",
-                           optimize_for_inference(copy.deepcopy(model).float(), dtype=dtype)))
+    if fast is not None:
+        candidates.append((f"fast {str(dtype).removeprefix('torch.')}", fast))
     rows = []
     for name, candidate in candidates:
         seconds = _time_forward(candidate, left.float() if name.startswith("fast") else left,
@@ -363,10 +380,7 @@ def export_command(args) -> int:
     from .export import export_onnx, require_onnx
 
     require_onnx()  # before the model is built: say how to install it and stop
-    for option, value in (("--height", args.height), ("--width", args.width)):
-        if value < INPUT_STRIDE or value % INPUT_STRIDE:
-            raise UsageError(f"{option} must be a positive multiple of {INPUT_STRIDE}, got {value} "
-                             "(the exported graph does no padding)")
+    require_input_size(args, "the exported graph does no padding")
     output = pathlib.Path(args.onnx)
     check_writable(output, args.overwrite)
     model = build_model(args)
@@ -399,7 +413,7 @@ def train_command(args) -> int:
 
     config = TrainConfig(
         dataset=args.dataset, output_dir=args.output_dir, roots=tuple(args.root or ()),
-        cost_volumes=tuple((args.cost_volumes or "gwc,norm_correlation").split(",")), max_disp=args.max_disp,
+        cost_volumes=cost_volumes(args), max_disp=args.max_disp,
         epochs=args.epochs, lr=args.lr, milestones=args.milestones, lr_gamma=args.lr_gamma,
         batch_size=args.batch_size, crop=args.crop, epoch_size=args.epoch_size, val_size=args.val_size,
         val_crop=args.val_crop, val_every=args.val_every, checkpoint_every=args.checkpoint_every,

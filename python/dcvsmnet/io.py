@@ -139,13 +139,17 @@ def read_kitti_disparity(path) -> np.ndarray:
 
 def write_kitti_disparity(path, disparity: np.ndarray) -> None:
     """float [H, W] disparity -> 16-bit PNG of disparity x 256 (clipped to the format's range)."""
-    import cv2
-
     disparity = np.asarray(disparity, dtype=np.float64)
     if disparity.ndim != 2:
         raise ValueError(f"write_kitti_disparity takes [H, W], got shape {disparity.shape}")
-    encoded = np.clip(np.round(np.nan_to_num(disparity, nan=0.0) * 256.0), 0, 65535).astype(np.uint16)
-    ok, png = cv2.imencode(".png", encoded)
+    write_png(path, np.clip(np.round(np.nan_to_num(disparity, nan=0.0) * 256.0), 0, 65535).astype(np.uint16))
+
+
+def write_png(path, image: np.ndarray) -> None:
+    """uint8 or uint16 [H, W] or [H, W, 3] (OpenCV's BGR order) -> a PNG file, written atomically."""
+    import cv2
+
+    ok, png = cv2.imencode(".png", np.ascontiguousarray(image))
     if not ok:
         raise ValueError(f"{path}: PNG encoding failed")
     with atomic_output(path) as f:

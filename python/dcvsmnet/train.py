@@ -34,10 +34,12 @@ import torch.nn.functional as F
 from . import io
 from .checkpoint import load_checkpoint, save_checkpoint
 from .config import DCVSMNetConfig
+from .datasets import kitti_layout, list_samples, load_sample
 from .inference import normalize, parse_device, predict
 from .losses import disparity_loss
 from .metrics import bad_pixel_rate, d1_error, end_point_error, valid_mask
 from .model import INPUT_STRIDE, DCVSMNet
+from .procedural import generate
 
 STATE_FILE = "train_state.pt"  # everything needed to resume
 BEST_FILE = "best.pt"  # the weights with the lowest validation EPE (our checkpoint format)
@@ -188,20 +190,22 @@ def occlusion_patch(right: torch.Tensor, generator: torch.Generator, probability
 
 
 def augment(left, right, disparity, crop, generator, patch_probability):
-    """One training sample, in the authors' order: per-view jitter of the whole images, a random crop,
-    the occluding patch, normalisation. left, right: Tensor[3, H, W] in [0, 1]; disparity: Tensor[H, W]
-    -> the same at `crop` size, the images ImageNet-normalised."""
-    h, w = disparity.shape
-    ch, cw = crop
-    if h < ch or w < cw:
-        raise ValueError(f"--crop {ch}x{cw} is larger than a {h}x{w} training image")
+    """One training sample, in the authors' order: per-view jitter of the whole images, a random crop
+    (none if `crop` is None), the occluding patch, normalisation. left, right: Tensor[3, H, W] in
+    [0, 1]; disparity: Tensor[H, W] -> the same at `crop` size, the images ImageNet-normalised. The
+    random draws come from `generator` (a CPU one); the images stay on their device."""
     jittered = color_jitter(torch.stack([left, right]), generator)
-    y = int(torch.randint(h - ch + 1, (), generator=generator))
-    x = int(torch.randint(w - cw + 1, (), generator=generator))
-    jittered = jittered[:, :, y:y + ch, x:x + cw]
+    if crop is not None:
+        h, w = disparity.shape
+        ch, cw = crop
+        if h < ch or w < cw:
+            raise ValueError(f"--crop {ch}x{cw} is larger than a {h}x{w} training image")
+        y = int(torch.randint(h - ch + 1, (), generator=generator))
+        x = int(torch.randint(w - cw + 1, (), generator=generator))
+        jittered, disparity = jittered[:, :, y:y + ch, x:x + cw], disparity[y:y + ch, x:x + cw]
     right_view = occlusion_patch(jittered[1], generator, patch_probability)
     left_view, right_view = normalize(torch.stack([jittered[0], right_view])).unbind(0)
-    return left_view, right_view, disparity[y:y + ch, x:x + cw].contiguous()
+    return left_view, right_view, disparity.contiguous()
 
 
 def _sample_generator(seed: int, epoch: int, index: int) -> torch.Generator:
@@ -218,8 +222,6 @@ class FileTrainingSet(torch.utils.data.Dataset):
         return len(self.samples)
 
     def __getitem__(self, key):
-        from .datasets import load_sample
-
         epoch, index = key
         data = load_sample(self.samples[index])
         left, right = (torch.from_numpy(data[k]).permute(2, 0, 1).float() / 255 for k in ("left", "right"))
@@ -295,8 +297,6 @@ class Trainer:
 
     # -- data
     def _prepare_files(self) -> None:
-        from .datasets import kitti_layout, list_samples, load_sample
-
         c = self.config
         if c.dataset == "sceneflow":
             train = list_samples("sceneflow", c.roots[0], "train")
@@ -307,7 +307,7 @@ class Trainer:
             train = [s for i, s in enumerate(samples) if i not in held_out]
             self.val_samples = [samples[i] for i in sorted(held_out)]
         # Checked here, not in a DataLoader worker, whose errors arrive wrapped.
-        height, width = load_sample(train[0])["disparity"].shape
+        height, width = io.read_disparity(train[0].disparity).shape
         if height < c.crop[0] or width < c.crop[1]:
             raise ValueError(f"--crop {c.crop[0]}x{c.crop[1]} is larger than the {height}x{width} image "
                              f"{train[0].left}")
@@ -326,8 +326,6 @@ class Trainer:
         c, p = self.config, self.process
         steps = self.steps_per_epoch()
         if c.dataset == "procedural":
-            from .procedural import generate
-
             for position in range(self.position, steps):
                 numbers = scene_numbers(self.epoch * steps + position, c.batch_size, p.rank, p.world_size)
                 scene = generate([_training_seed(c.seed, n) for n in numbers], *c.crop, max_disp=c.max_disp,
@@ -387,8 +385,6 @@ class Trainer:
     def _validation_pairs(self):
         c, p = self.config, self.process
         if c.dataset == "procedural":
-            from .procedural import generate
-
             crop = c.val_crop or c.crop
             mine = list(range(p.rank, c.val_size, p.world_size))
             for start in range(0, len(mine), self.batch):
@@ -398,8 +394,6 @@ class Trainer:
                     est = self.model(normalize(scene["left"]), normalize(scene["right"]))
                 yield from zip(est.float(), scene["disparity"])
             return
-        from .datasets import load_sample
-
         for sample in self.val_samples[p.rank::p.world_size]:
             data = load_sample(sample)
             est = predict(self.model, data["left"], data["right"])
@@ -567,16 +561,11 @@ def _validation_seed(seed: int, index: int) -> int:
 
 
 def _augment_batch(scene: dict, seed: int, epoch: int, first: int, patch_probability: float) -> dict:
-    """The authors' jitter and occluder on a generated batch (no crop: scenes come at the crop size)."""
-    lefts, rights = [], []
-    for i in range(scene["left"].shape[0]):
-        # The random factors come from a CPU generator; the images stay on their device.
-        generator = _sample_generator(seed, epoch, first + i)
-        views = color_jitter(torch.stack([scene["left"][i], scene["right"][i]]), generator)
-        lefts.append(views[0])
-        rights.append(occlusion_patch(views[1], generator, patch_probability))
-    return {"left": normalize(torch.stack(lefts)), "right": normalize(torch.stack(rights)),
-            "disparity": scene["disparity"]}
+    """`augment` on each generated scene of a batch, without the crop (scenes come at the crop size)."""
+    samples = [augment(scene["left"][i], scene["right"][i], scene["disparity"][i], None,
+                       _sample_generator(seed, epoch, first + i), patch_probability)
+               for i in range(scene["left"].shape[0])]
+    return {key: torch.stack(views) for key, views in zip(("left", "right", "disparity"), zip(*samples))}
 
 
 def _progress(total: int, done: int, label: str):
@@ -619,10 +608,7 @@ def plot_curves(history: list[dict], path) -> None:
             cv2.putText(panel, f"step {int(smax)}", (right - 80, bottom + 20), cv2.FONT_HERSHEY_SIMPLEX, 0.4,
                         (0, 0, 0), 1, cv2.LINE_AA)
         panels.append(panel)
-    ok, data = cv2.imencode(".png", np.hstack(panels))
-    if ok:
-        with io.atomic_output(path) as f:
-            f.write(data.tobytes())
+    io.write_png(path, np.hstack(panels))
 
 
 def train(config: TrainConfig) -> dict:
