@@ -218,7 +218,7 @@ def test_eval_command_runs_the_network(tmp_path, capsys):
                           "-o", str(tmp_path), "--max-disp", "32", "--limit", "1"], capsys)
     assert code == 0, err
     summary = json.loads(output_paths(tmp_path, "middlebury2014", "train")[1].read_text())
-    assert summary["images"] == 1 and "random weights" in summary["description"]
+    assert summary["images"] == 1 and "the shipped weights" in summary["description"]
     assert all(v is not None and v >= 0 for v in summary["metrics"].values())
     assert "bad-2.0-noc" in out
 

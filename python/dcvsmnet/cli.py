@@ -242,7 +242,7 @@ def evaluate_command(args) -> int:
     require_ground_truth(samples, args.dataset, split)
     model = build_model(args)
     config = getattr(model, "config", None)  # None for a stand-in predictor (the tests' stub)
-    weights = f"checkpoint {args.checkpoint}" if args.checkpoint else "random weights"
+    weights = getattr(args, "weights", "a stand-in predictor")  # load_model says which weights it used
     description = (f"DCVSMNet {config.name} ({weights}, {args.device}{', float16' if args.half else ''})"
                    if config else None)
     result = evaluate(model, args.dataset, args.root, split, samples=samples, output_dir=args.output_dir,
