@@ -7,14 +7,25 @@ backward ops, which have kernels of their own (csrc/cpu, csrc/cuda).
 from __future__ import annotations
 
 import torch
+from torch._prims_common import suggest_memory_format
 
 _ops = torch.ops.dcvsm_ext
 
 
-def _volume_fake(channels_of):
+def _channels_last_pair(left, right):
+    """Whether the CPU group-wise volumes compute straight from NHWC into a channels_last_3d volume:
+    the rule of channels_last_pair in csrc/cpu/shifted_volume.h (suggest_memory_format is its Python twin)."""
+    _, c, h, w = left.shape
+    return (left.device.type == "cpu" and c > 1 and h * w > 1
+            and all(suggest_memory_format(t) == torch.channels_last for t in (left, right)))
+
+
+def _volume_fake(channels_of, keeps_channels_last=False):
     def fake(left, right, max_disp, *groups):
         b, c, h, w = left.shape
-        return left.new_empty([b, channels_of(c, *groups), max_disp, h, w])
+        nhwc = keeps_channels_last and _channels_last_pair(left, right)
+        return torch.empty([b, channels_of(c, *groups), max_disp, h, w], dtype=left.dtype, device=left.device,
+                           memory_format=torch.channels_last_3d if nhwc else torch.contiguous_format)
 
     return fake
 
@@ -23,8 +34,8 @@ def _pair_fake(grad_volume, left, right, *args):
     return torch.empty_like(left), torch.empty_like(right)
 
 
-torch.library.register_fake("dcvsm_ext::gwc_volume")(_volume_fake(lambda c, g: g))
-torch.library.register_fake("dcvsm_ext::gwc_subtract_volume")(_volume_fake(lambda c, g: g))
+torch.library.register_fake("dcvsm_ext::gwc_volume")(_volume_fake(lambda c, g: g, keeps_channels_last=True))
+torch.library.register_fake("dcvsm_ext::gwc_subtract_volume")(_volume_fake(lambda c, g: g, keeps_channels_last=True))
 torch.library.register_fake("dcvsm_ext::norm_correlation_volume")(_volume_fake(lambda c: 1))
 torch.library.register_fake("dcvsm_ext::concat_volume")(_volume_fake(lambda c: 2 * c))
 for _name in ("gwc_volume", "gwc_subtract_volume", "norm_correlation_volume"):

@@ -18,7 +18,9 @@ def gwc_volume(left: torch.Tensor, right: torch.Tensor, max_disp: int, num_group
     """Group-wise correlation volume (mean over each group's channels of left * shifted right).
 
     left, right: Tensor[B, C, H, W] with C divisible by num_groups; max_disp: D >= 1 (may exceed W)
-    -> Tensor[B, num_groups, D, H, W], 0 where x < d.
+    -> Tensor[B, num_groups, D, H, W], 0 where x < d. On the CPU, channels-last inputs (both NHWC in
+    memory, C > 1, H * W > 1) give a channels_last_3d volume, computed without layout copies; the
+    values are the same, bit for bit.
     """
     _checks.check_feature_pair(left, right, max_disp)
     _checks.check_groups(left.shape[1], num_groups)
@@ -29,7 +31,8 @@ def gwc_subtract_volume(left: torch.Tensor, right: torch.Tensor, max_disp: int, 
     """Group-wise subtraction volume (sum over each group's channels of (left - shifted right)^2).
 
     left, right: Tensor[B, C, H, W] with C divisible by num_groups; max_disp: D >= 1
-    -> Tensor[B, num_groups, D, H, W], 0 where x < d.
+    -> Tensor[B, num_groups, D, H, W], 0 where x < d. Memory layout as for gwc_volume: channels-last
+    inputs on the CPU give a channels_last_3d volume with the same values.
     """
     _checks.check_feature_pair(left, right, max_disp)
     _checks.check_groups(left.shape[1], num_groups)
