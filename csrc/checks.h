@@ -59,4 +59,19 @@ inline void check_upsample(const char* op, const at::Tensor& disparity, const at
                     disparity.sizes());
 }
 
+// conv_epilogue: x [B, C, ...] (at least 2-D), bias [C], residual (optional) shaped like x; one device, one dtype.
+inline void check_epilogue(const char* op, const at::Tensor& x, const at::Tensor& bias,
+                           const c10::optional<at::Tensor>& residual) {
+  TORCH_CHECK_TYPE(at::isFloatingType(x.scalar_type()), op, ": x must be a floating tensor, got ", x.scalar_type());
+  TORCH_CHECK_VALUE(x.dim() >= 2, op, ": x must be [B, C, ...], got ", x.sizes());
+  check_floating(op, "bias", bias, 1);
+  check_same_device_dtype(op, x, bias);
+  TORCH_CHECK_VALUE(bias.size(0) == x.size(1), op, ": bias must have C = ", x.size(1), " elements, got ", bias.size(0));
+  if (residual.has_value()) {
+    check_same_device_dtype(op, x, *residual);
+    TORCH_CHECK_VALUE(residual->sizes() == x.sizes(), op, ": residual must be shaped like x ", x.sizes(), ", got ",
+                      residual->sizes());
+  }
+}
+
 }  // namespace dcvsm_ext

@@ -21,6 +21,7 @@ from . import reference  # noqa: E402
 from .ops import (  # noqa: E402
     concat_volume,
     context_upsample,
+    conv_epilogue,
     gwc_subtract_volume,
     gwc_volume,
     norm_correlation_volume,
@@ -40,6 +41,7 @@ __all__ = [
     "concat_volume",
     "topk_regression",
     "context_upsample",
+    "conv_epilogue",
     "has_cuda",
     "reference",
 ]

@@ -74,3 +74,24 @@ def check_upsample(disparity, weights) -> None:
     if tuple(weights.shape) != expected:
         raise ValueError(f"weights must be [B, 9, 4h, 4w] = {list(expected)} for disparity of shape "
                          f"{tuple(disparity.shape)}, got {tuple(weights.shape)}")
+
+
+def check_epilogue(x, bias, residual, negative_slope) -> None:
+    """x: Tensor[B, C, ...]; bias: Tensor[C]; residual: None or shaped like x; negative_slope: None or >= 0."""
+    if not isinstance(x, torch.Tensor):
+        raise TypeError(f"x must be a torch.Tensor, got {type(x).__name__}")
+    check_tensor("x", x, max(x.dim(), 2))
+    check_tensor("bias", bias, 1)
+    check_same("x", x, "bias", bias)
+    if bias.shape[0] != x.shape[1]:
+        raise ValueError(f"bias must have one value per channel of x ({x.shape[1]}), got shape {tuple(bias.shape)}")
+    if residual is not None:
+        check_tensor("residual", residual, x.dim())
+        check_same("x", x, "residual", residual)
+        if residual.shape != x.shape:
+            raise ValueError(f"residual must be shaped like x {tuple(x.shape)}, got {tuple(residual.shape)}")
+    if negative_slope is not None:
+        if isinstance(negative_slope, bool) or not isinstance(negative_slope, (int, float)):
+            raise TypeError(f"negative_slope must be a float or None, got {type(negative_slope).__name__}")
+        if not negative_slope >= 0:  # the backward reads the sign of the input from the output
+            raise ValueError(f"negative_slope must be >= 0, got {negative_slope}")

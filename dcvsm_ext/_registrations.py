@@ -130,3 +130,30 @@ def _upsample_backward(ctx, grad_upsampled):
 
 
 torch.library.register_autograd("dcvsm_ext::context_upsample", _upsample_backward, setup_context=_upsample_setup)
+
+
+@torch.library.register_fake("dcvsm_ext::conv_epilogue")
+def _(x, bias, residual, negative_slope):
+    # The layout rule of epilogue_args (csrc/epilogue.h): x's own if dense channels-last, else contiguous.
+    fmt = suggest_memory_format(x)
+    if fmt == torch.contiguous_format or not x.is_contiguous(memory_format=fmt):
+        fmt = torch.contiguous_format
+    return torch.empty(x.shape, dtype=x.dtype, device=x.device, memory_format=fmt)
+
+
+def _epilogue_setup(ctx, inputs, output):
+    _, _, residual, negative_slope = inputs
+    ctx.negative_slope, ctx.has_residual = negative_slope, residual is not None
+    ctx.save_for_backward(output if negative_slope is not None else None)
+
+
+def _epilogue_backward(ctx, grad):
+    # With a slope >= 0 the output is > 0 exactly where the activation's input is: LeakyReLU's mask.
+    (out,) = ctx.saved_tensors
+    if ctx.negative_slope is not None:
+        grad = torch.where(out > 0, grad, grad * ctx.negative_slope)
+    grad_bias = grad.sum(dim=[0, *range(2, grad.dim())])
+    return grad, grad_bias, grad if ctx.has_residual else None, None
+
+
+torch.library.register_autograd("dcvsm_ext::conv_epilogue", _epilogue_backward, setup_context=_epilogue_setup)

@@ -76,3 +76,17 @@ def context_upsample(disparity: torch.Tensor, weights: torch.Tensor) -> torch.Te
     """
     _checks.check_upsample(disparity, weights)
     return _ops.context_upsample(disparity, weights)
+
+
+def conv_epilogue(x: torch.Tensor, bias: torch.Tensor, residual: torch.Tensor | None = None,
+                  negative_slope: float | None = None) -> torch.Tensor:
+    """What follows a convolution, in one pass: act(x + bias[c] + residual), where act is
+    LeakyReLU(negative_slope) (0 gives ReLU) or none when negative_slope is None. For networks whose
+    BatchNorm is folded into the convolutions (the bias) at inference.
+
+    x: Tensor[B, C, ...]; bias: Tensor[C]; residual: None or shaped like x -> Tensor shaped like x, in
+    x's layout if x is dense channels-last (NHWC, NDHWC), else contiguous. CPU: float32, float64;
+    CUDA: also float16 and bfloat16 (summed in float32, rounded once).
+    """
+    _checks.check_epilogue(x, bias, residual, negative_slope)
+    return _ops.conv_epilogue(x, bias, residual, None if negative_slope is None else float(negative_slope))

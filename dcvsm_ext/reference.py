@@ -23,6 +23,7 @@ __all__ = [
     "concat_volume",
     "topk_regression",
     "context_upsample",
+    "conv_epilogue",
 ]
 
 
@@ -129,3 +130,17 @@ def context_upsample(disparity: torch.Tensor, weights: torch.Tensor) -> torch.Te
     unfolded = F.unfold(disparity, 3, 1, 1).reshape(b, -1, h, w)
     unfolded = F.interpolate(unfolded, (h * 4, w * 4), mode="nearest").reshape(b, 9, h * 4, w * 4)
     return (unfolded * weights).sum(1)
+
+
+def conv_epilogue(x: torch.Tensor, bias: torch.Tensor, residual: torch.Tensor | None = None,
+                  negative_slope: float | None = None) -> torch.Tensor:
+    """act(x + bias[c] + residual) as three torch ops: the bias add a convolution with bias does, the
+    residual add, then LeakyReLU(negative_slope) (none when None).
+
+    x: Tensor[B, C, ...]; bias: Tensor[C]; residual: None or shaped like x -> Tensor shaped like x.
+    """
+    _checks.check_epilogue(x, bias, residual, negative_slope)
+    out = x + bias.view(1, -1, *(1,) * (x.dim() - 2))
+    if residual is not None:
+        out = out + residual
+    return out if negative_slope is None else F.leaky_relu(out, negative_slope)

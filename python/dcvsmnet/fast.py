@@ -7,7 +7,8 @@ What it changes, in a deep copy (the model passed in is left as it is):
 - channels-last weights and inputs (NHWC / NDHWC end to end: cuDNN and oneDNN run their native
   layout and no tensor is transposed around a convolution), in-place activations;
 - CUDA: cuDNN autotuning, and one CUDA graph per input shape, captured on the first call of that shape
-  (launch overhead gone); CPU: every convolution on oneDNN (`DCVSMNet.use_onednn`), with its bias
+  (launch overhead gone); each convolution's bias, activation and residual sum in one pass
+  (`dcvsm_ext.conv_epilogue`); CPU: every convolution on oneDNN (`DCVSMNet.use_onednn`), with its bias
   and activation applied inside the oneDNN call;
 - optionally bfloat16 (CUDA and CPU with AMX / avx512-bf16) or float16 (CUDA) convolutions under
   autocast, with the top-k regression and the upsampling kept in float32.
@@ -24,10 +25,13 @@ import copy
 import warnings
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
+import dcvsm_ext
+
 from .backend import get_ops
-from .blocks import ConvBnAct
+from .blocks import ConvBnAct, ResidualBlock
 from .model import INPUT_STRIDE, DCVSMNet, _check_images
 
 DTYPES = (torch.float32, torch.float64, torch.bfloat16, torch.float16)
@@ -93,10 +97,12 @@ def _has_onednn_fusion() -> bool:
 
 class _OneDNNConvAct(nn.Module):
     """A folded ConvBnAct (plain 2-D or 3-D convolution, then its activation if any) as one oneDNN
-    call that applies bias and activation while the output is in cache: the op inductor uses on the
-    CPU. Elsewhere (another device, float64) it runs the two modules.
+    call that applies bias, a residual sum (when given, without activation) and activation while the
+    output is in cache: the ops inductor uses on the CPU. Elsewhere (another device, float64) it runs
+    the modules.
 
-    x: Tensor[B, C_in, (D,) H, W] -> Tensor[B, C_out, (D',) H', W'], channels-last
+    x: Tensor[B, C_in, (D,) H, W] (, residual shaped like the output) -> Tensor[B, C_out, (D',) H', W'],
+    channels-last
     """
 
     def __init__(self, conv: nn.modules.conv._ConvNd, act: nn.Module | None) -> None:
@@ -111,14 +117,21 @@ class _OneDNNConvAct(nn.Module):
             assert isinstance(act, nn.ReLU), act
             self.attr, self.scalars = "relu", []
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, residual: torch.Tensor | None = None) -> torch.Tensor:
         c = self.conv
         if x.device.type != "cpu" or c.weight.dtype not in (torch.float32, torch.bfloat16):
-            return c(x) if self.act is None else self.act(c(x))
+            y = c(x) if residual is None else c(x) + residual
+            return y if self.act is None else self.act(y)
         # The op is not on autocast's lists: inputs take the weights' dtype here, as autocast would.
-        x = x.to(dtype=c.weight.dtype, memory_format=torch.channels_last if x.dim() == 4 else torch.channels_last_3d)
-        return torch.ops.mkldnn._convolution_pointwise(x, c.weight, c.bias, list(c.padding), list(c.stride),
-                                                       list(c.dilation), c.groups, self.attr, self.scalars, "")
+        layout = torch.channels_last if x.dim() == 4 else torch.channels_last_3d
+        x = x.to(dtype=c.weight.dtype, memory_format=layout)
+        conv = (list(c.padding), list(c.stride), list(c.dilation), c.groups)
+        if residual is None:
+            return torch.ops.mkldnn._convolution_pointwise(x, c.weight, c.bias, *conv, self.attr, self.scalars, "")
+        assert self.act is None, "a residual sum is fused only into a convolution without activation"
+        residual = residual.to(dtype=x.dtype, memory_format=layout)
+        return torch.ops.mkldnn._convolution_pointwise.binary(x, residual, c.weight, c.bias, *conv, "add", None,
+                                                              None, [], None)
 
 
 def _fuse_conv_activations(net: nn.Module) -> None:
@@ -127,6 +140,76 @@ def _fuse_conv_activations(net: nn.Module) -> None:
         for name, child in list(parent.named_children()):
             if isinstance(child, ConvBnAct) and "bn" not in child._modules and not child.conv.transposed:
                 setattr(parent, name, _OneDNNConvAct(child.conv, child._modules.get("act")))
+
+
+# ---- elsewhere (CUDA, CPU float64): bias, residual and activation in one pass ----------------------
+
+def _activation_slope(act: nn.Module | None) -> float | None:
+    if act is None:
+        return None
+    assert isinstance(act, (nn.LeakyReLU, nn.ReLU)), act
+    return act.negative_slope if isinstance(act, nn.LeakyReLU) else 0.0
+
+
+class _ConvEpilogue(nn.Module):
+    """A convolution with bias (plain or transposed, folded BatchNorm) and its activation, if any: the
+    convolution runs without its bias, then `dcvsm_ext.conv_epilogue` adds the bias (and a residual,
+    when given) and applies the activation in one pass. On CUDA PyTorch adds a convolution's bias in a
+    separate broadcast kernel that is unvectorised on channels-last tensors: those adds and the
+    activations were 1.7 of the 7.6 ms of a 384x1248 forward on an H200 (benchmarks/profile_fast.py).
+
+    x: Tensor[B, C_in, (D,) H, W] (, residual shaped like the output) -> Tensor[B, C_out, (D',) H', W']
+    """
+
+    def __init__(self, conv: nn.modules.conv._ConvNd, act: nn.Module | None) -> None:
+        super().__init__()
+        assert conv.bias is not None and conv.padding_mode == "zeros", conv
+        self.conv, self.negative_slope = conv, _activation_slope(act)
+
+    def forward(self, x: torch.Tensor, residual: torch.Tensor | None = None) -> torch.Tensor:
+        c = self.conv
+        if c.transposed:
+            transposed = F.conv_transpose2d if c.weight.dim() == 4 else F.conv_transpose3d
+            y = transposed(x, c.weight, None, c.stride, c.padding, c.output_padding, c.groups, c.dilation)
+        else:
+            y = c._conv_forward(x, c.weight, None)
+        # Under autocast y may be in another dtype than the weights: the epilogue takes one dtype.
+        residual = None if residual is None else residual.to(y.dtype)
+        return dcvsm_ext.conv_epilogue(y, c.bias.to(y.dtype), residual, self.negative_slope)
+
+
+def _fuse_conv_epilogues(net: nn.Module) -> None:
+    """In place: every convolution with a bias (folded ConvBnAct, with its activation; or bare) becomes
+    a `_ConvEpilogue`."""
+    for parent in list(net.modules()):
+        for name, child in list(parent.named_children()):
+            if isinstance(child, ConvBnAct) and "bn" not in child._modules and child.conv.bias is not None:
+                setattr(parent, name, _ConvEpilogue(child.conv, child._modules.get("act")))
+            elif isinstance(child, nn.modules.conv._ConvNd) and child.bias is not None:
+                setattr(parent, name, _ConvEpilogue(child, None))
+
+
+# ---- both: the residual sums inside the convolutions ----------------------------------------------
+
+class _FusedResidualBlock(nn.Module):
+    """A folded ResidualBlock whose shortcut sum happens inside its second convolution (a
+    `_OneDNNConvAct` or `_ConvEpilogue`, which take `residual=`) instead of in a separate add."""
+
+    def __init__(self, block: ResidualBlock) -> None:
+        super().__init__()
+        self.conv1, self.conv2, self.downsample = block.conv1, block.conv2, block.downsample
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        shortcut = x if self.downsample is None else self.downsample(x)
+        return self.conv2(self.conv1(x), residual=shortcut)
+
+
+def _fuse_residual_sums(net: nn.Module) -> None:
+    """In place: every ResidualBlock whose second convolution is a fused one becomes a `_FusedResidualBlock`."""
+    for parent in list(net.modules()):
+        for name, child in list(parent.named_children()):
+            if isinstance(child, ResidualBlock) and isinstance(child.conv2, (_OneDNNConvAct, _ConvEpilogue)):
+                setattr(parent, name, _FusedResidualBlock(child))
 
 
 # ---- the fast module ------------------------------------------------------------------------------
@@ -317,6 +400,9 @@ def optimize_for_inference(model: DCVSMNet, *, dtype: torch.dtype = torch.float3
     net.use_onednn(device.type == "cpu" and dtype == torch.float32)  # oneDNN takes bfloat16 by itself
     if device.type == "cpu" and dtype in (torch.float32, torch.bfloat16) and _has_onednn_fusion():
         _fuse_conv_activations(net)
+    else:
+        _fuse_conv_epilogues(net)
+    _fuse_residual_sums(net)
     net.to(dtype)  # bfloat16/float16 weights too: autocast then casts only activations that enter as float32
     for m in net.modules():
         if isinstance(m, (nn.LeakyReLU, nn.ReLU)):

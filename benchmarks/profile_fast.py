@@ -1,0 +1,127 @@
+"""Where the fast path's GPU time goes: a kernel profile of one forward at 384x1248, batch 1.
+
+    python benchmarks/profile_fast.py --out DIR [--dtypes fp32,bf16] [--height 384 --width 1248]
+
+For each precision: `optimize_for_inference(model, dtype=..., cuda_graphs=False)` (the same kernels
+a graph replays, launched eagerly so the profiler sees each one), three warm-up calls, then
+torch.profiler over five calls. Writes DIR/profile_<dtype>.txt: the GPU time per forward by
+category (kernel-name patterns below) and the 40 kernels with the most GPU time, and
+DIR/profile.json with the same figures. Also times the graph replay of the same path, so the
+kernel total can be compared with what a user sees.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import pathlib
+import re
+import statistics
+import time
+
+import torch
+
+from dcvsmnet import DCVSMNet
+from dcvsmnet.fast import optimize_for_inference
+
+CALLS = 5
+# First match wins; names are cuDNN / cuBLAS / ATen / our kernels' (csrc/cuda).
+CATEGORIES = [
+    ("layout copies", r"nchwToNhwc|nhwcToNchw|transpose|permute|copy|Copy"),
+    ("convolution", r"conv|Conv|xmma|implicit|gemm|Gemm|sm80|sm90|cutlass|cudnn|wgrad|dgrad|fprop"),
+    ("cost volumes", r"gwc|correlation|concat_volume|subtract"),
+    ("top-k, upsampling", r"topk|context_upsample|upsample"),
+    ("element-wise", r"elementwise|vectorized|unrolled|leaky|relu|add|mul|where|fill"),
+    ("reductions", r"reduce|Reduce|softmax|sum"),
+    ("interpolation", r"interp|bilinear|nearest|grid"),
+]
+DTYPES = {"fp32": torch.float32, "bf16": torch.bfloat16, "fp16": torch.float16}
+
+
+def _category(name: str) -> str:
+    for label, pattern in CATEGORIES:
+        if re.search(pattern, name):
+            return label
+    return "other"
+
+
+def _device_us(event) -> float:
+    # torch >= 2.4 names it device_time_total; older releases cuda_time_total.
+    return getattr(event, "device_time_total", None) or getattr(event, "cuda_time_total", 0.0)
+
+
+def profile(fast, left, right) -> dict:
+    for _ in range(3):
+        fast(left, right)
+    torch.cuda.synchronize()
+    activities = [torch.profiler.ProfilerActivity.CPU, torch.profiler.ProfilerActivity.CUDA]
+    with torch.profiler.profile(activities=activities) as prof:
+        for _ in range(CALLS):
+            fast(left, right)
+        torch.cuda.synchronize()
+    kernels = [e for e in prof.key_averages() if e.device_type == torch.autograd.DeviceType.CUDA]
+    rows = sorted(((_device_us(e) / CALLS, e.count // CALLS, e.key) for e in kernels), reverse=True)
+    categories: dict[str, float] = {}
+    launches: dict[str, int] = {}
+    for us, count, name in rows:
+        label = _category(name)
+        categories[label] = categories.get(label, 0.0) + us
+        launches[label] = launches.get(label, 0) + count
+    return {"kernel_us_per_forward": sum(r[0] for r in rows), "launches_per_forward": sum(r[1] for r in rows),
+            "categories_us": categories, "category_launches": launches,
+            "top": [{"us": us, "launches": count, "name": name[:160]} for us, count, name in rows[:40]]}
+
+
+def replay_ms(fast, left, right, rounds: int = 30) -> float:
+    for _ in range(3):
+        fast(left, right)
+    times = []
+    for _ in range(rounds):
+        torch.cuda.synchronize()
+        start = time.perf_counter()
+        fast(left, right)
+        torch.cuda.synchronize()
+        times.append((time.perf_counter() - start) * 1e3)
+    return statistics.median(times)
+
+
+def report(label: str, result: dict) -> str:
+    lines = [f"# {label}: {result['kernel_us_per_forward'] / 1e3:.2f} ms of GPU kernels per forward, "
+             f"{result['launches_per_forward']} launches; graph replay {result['graph_replay_ms']:.2f} ms", "",
+             "| category | ms per forward | share | launches |", "|---|---:|---:|---:|"]
+    total = result["kernel_us_per_forward"]
+    for name, us in sorted(result["categories_us"].items(), key=lambda kv: -kv[1]):
+        lines.append(f"| {name} | {us / 1e3:.3f} | {100 * us / total:.1f} % | {result['category_launches'][name]} |")
+    lines += ["", "| us per forward | launches | kernel |", "|---:|---:|---|"]
+    lines += [f"| {r['us']:.1f} | {r['launches']} | `{r['name']}` |" for r in result["top"]]
+    return "\n".join(lines) + "\n"
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--out", type=pathlib.Path, required=True)
+    parser.add_argument("--dtypes", default="fp32,bf16")
+    parser.add_argument("--height", type=int, default=384)
+    parser.add_argument("--width", type=int, default=1248)
+    args = parser.parse_args()
+    if not torch.cuda.is_available():
+        raise SystemExit("profile_fast.py needs a GPU")
+    args.out.mkdir(parents=True, exist_ok=True)
+    torch.manual_seed(0)
+    model = DCVSMNet().cuda().eval()
+    left, right = (torch.randn(1, 3, args.height, args.width, device="cuda") for _ in range(2))
+    results = {"card": torch.cuda.get_device_name(), "torch": torch.__version__,
+               "size": f"{args.height}x{args.width}"}
+    for name in args.dtypes.split(","):
+        eager = optimize_for_inference(model, dtype=DTYPES[name], cuda_graphs=False)
+        result = profile(eager, left, right)
+        result["graph_replay_ms"] = replay_ms(optimize_for_inference(model, dtype=DTYPES[name]), left, right)
+        results[name] = result
+        text = report(f"fast {name}, {results['size']}, {results['card']}", result)
+        (args.out / f"profile_{name}.txt").write_text(text)
+        print(text)
+    (args.out / "profile.json").write_text(json.dumps(results, indent=1))
+
+
+if __name__ == "__main__":
+    main()
