@@ -29,7 +29,7 @@ from dcvsm_ext import _checks
 
 from . import io
 from .backend import OpSet
-from .model import INPUT_STRIDE, DCVSMNet
+from .model import INPUT_STRIDE, DCVSMNet, check_size
 
 INSTALL_HINT = 'pip install "dcvsmnet[onnx]"'
 DEFAULT_OPSET = 18
@@ -135,15 +135,6 @@ EXPORT_OPS = OpSet("onnx", gwc_volume, gwc_subtract_volume, norm_correlation_vol
 
 # ---- export ---------------------------------------------------------------------------------------
 
-def _check_int(name: str, value, multiple: int = 1) -> None:
-    if isinstance(value, bool) or not isinstance(value, int):
-        raise ValueError(f"{name} must be an int, got {type(value).__name__} {value!r}")
-    if value < 1 or value % multiple:
-        what = f"a positive multiple of {multiple}" if multiple > 1 else "a positive int"
-        why = " (the network's stride; dcvsmnet.predict pads images to it)" if multiple > 1 else ""
-        raise ValueError(f"{name} must be {what}, got {value}{why}")
-
-
 def _check_path(path) -> pathlib.Path:
     if not isinstance(path, (str, os.PathLike)):
         raise ValueError(f"path must be a str or os.PathLike, got {type(path).__name__}")
@@ -197,10 +188,10 @@ def export_onnx(model: DCVSMNet, path, height: int, width: int, *, batch: int = 
     if not isinstance(model, DCVSMNet):
         raise ValueError(f"model must be a DCVSMNet, got {type(model).__name__}")
     path = _check_path(path)
-    _check_int("height", height, INPUT_STRIDE)
-    _check_int("width", width, INPUT_STRIDE)
-    _check_int("batch", batch)
-    _check_int("opset", opset)
+    check_size("height", height, INPUT_STRIDE)
+    check_size("width", width, INPUT_STRIDE)
+    check_size("batch", batch)
+    check_size("opset", opset)
     if opset < MIN_OPSET:
         raise ValueError(f"opset must be >= {MIN_OPSET} (torch's ONNX exporter writes no older one), got {opset}")
     onnx = require_onnx()

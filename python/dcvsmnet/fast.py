@@ -32,7 +32,7 @@ import dcvsm_ext
 
 from .backend import get_ops
 from .blocks import ConvBnAct, ResidualBlock
-from .model import INPUT_STRIDE, DCVSMNet, _check_images
+from .model import INPUT_STRIDE, DCVSMNet, _check_images, check_size
 
 DTYPES = (torch.float32, torch.float64, torch.bfloat16, torch.float16)
 _LOW_PRECISION = (torch.bfloat16, torch.float16)
@@ -347,12 +347,6 @@ class FastDCVSMNet(nn.Module):
         return f"dtype={self.dtype}, {layout}, cuda_graphs={self.cuda_graphs}, max_graphs={self.max_graphs}"
 
 
-def _check_size(name: str, value, multiple: int = 1) -> None:
-    if isinstance(value, bool) or not isinstance(value, int) or value < 1 or value % multiple:
-        what = f"a positive multiple of {multiple}" if multiple > 1 else "a positive int"
-        raise ValueError(f"{name} must be {what}, got {value!r}")
-
-
 def optimize_for_inference(model: DCVSMNet, *, dtype: torch.dtype = torch.float32, height: int | None = None,
                            width: int | None = None, batch_size: int | None = None, cuda_graphs: bool = True,
                            channels_last: bool = True, max_graphs: int = 4,
@@ -384,9 +378,9 @@ def optimize_for_inference(model: DCVSMNet, *, dtype: torch.dtype = torch.float3
     if batch_size is not None and height is None:
         raise ValueError("batch_size needs height and width")
     if height is not None:
-        _check_size("height", height, INPUT_STRIDE)
-        _check_size("width", width, INPUT_STRIDE)
-        _check_size("batch_size", 1 if batch_size is None else batch_size)
+        check_size("height", height, INPUT_STRIDE)
+        check_size("width", width, INPUT_STRIDE)
+        check_size("batch_size", 1 if batch_size is None else batch_size)
     for name, flag in (("cuda_graphs", cuda_graphs), ("channels_last", channels_last), ("compile", compile)):
         if not isinstance(flag, bool):
             raise ValueError(f"{name} must be a bool, got {flag!r}")

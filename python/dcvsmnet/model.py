@@ -86,6 +86,16 @@ class DCVSMNet(nn.Module):
         return f"variant={self.config.name!r}, ops={self.ops.name!r}"
 
 
+def check_size(name: str, value, multiple: int = 1) -> None:
+    """A static input size or count (height, width, batch...): a positive int, a multiple of `multiple`."""
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise ValueError(f"{name} must be an int, got {type(value).__name__} {value!r}")
+    if value < 1 or value % multiple:
+        what = f"a positive multiple of {multiple}" if multiple > 1 else "a positive int"
+        why = " (the network's stride; dcvsmnet.predict pads images to it)" if multiple == INPUT_STRIDE else ""
+        raise ValueError(f"{name} must be {what}, got {value}{why}")
+
+
 def _check_images(left: torch.Tensor, right: torch.Tensor) -> None:
     for name, image in (("left", left), ("right", right)):
         if not isinstance(image, torch.Tensor) or image.dim() != 4 or image.shape[1] != 3:
