@@ -23,6 +23,7 @@ import torch
 
 from dcvsmnet import DCVSMNet
 from dcvsmnet.fast import optimize_for_inference
+from dcvsmnet.io import atomic_output
 
 CALLS = 5
 # First match wins; names are cuDNN / cuBLAS / ATen / our kernels' (csrc/cuda).
@@ -31,7 +32,7 @@ CATEGORIES = [
     ("convolution", r"conv|Conv|xmma|implicit|gemm|Gemm|sm80|sm90|cutlass|cudnn|wgrad|dgrad|fprop"),
     ("cost volumes", r"gwc|correlation|concat_volume|subtract"),
     ("top-k, upsampling", r"topk|context_upsample|upsample"),
-    ("element-wise", r"elementwise|vectorized|unrolled|leaky|relu|add|mul|where|fill"),
+    ("element-wise", r"epilogue|elementwise|vectorized|unrolled|leaky|relu|add|mul|where|fill"),
     ("reductions", r"reduce|Reduce|softmax|sum"),
     ("interpolation", r"interp|bilinear|nearest|grid"),
 ]
@@ -97,10 +98,23 @@ def report(label: str, result: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
+def _dtype_list(text: str) -> list[str]:
+    names = [name.strip() for name in text.split(",")]
+    unknown = [name for name in names if name not in DTYPES]
+    if unknown:
+        raise argparse.ArgumentTypeError(f"unknown {', '.join(unknown)}; known: {', '.join(DTYPES)}")
+    return names
+
+
+def _write(path: pathlib.Path, text: str) -> None:
+    with atomic_output(path) as f:
+        f.write(text.encode())
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", type=pathlib.Path, required=True)
-    parser.add_argument("--dtypes", default="fp32,bf16")
+    parser.add_argument("--dtypes", default="fp32,bf16", type=_dtype_list, help="comma-separated: fp32, bf16, fp16")
     parser.add_argument("--height", type=int, default=384)
     parser.add_argument("--width", type=int, default=1248)
     args = parser.parse_args()
@@ -112,15 +126,15 @@ def main() -> None:
     left, right = (torch.randn(1, 3, args.height, args.width, device="cuda") for _ in range(2))
     results = {"card": torch.cuda.get_device_name(), "torch": torch.__version__,
                "size": f"{args.height}x{args.width}"}
-    for name in args.dtypes.split(","):
+    for name in args.dtypes:
         eager = optimize_for_inference(model, dtype=DTYPES[name], cuda_graphs=False)
         result = profile(eager, left, right)
         result["graph_replay_ms"] = replay_ms(optimize_for_inference(model, dtype=DTYPES[name]), left, right)
         results[name] = result
         text = report(f"fast {name}, {results['size']}, {results['card']}", result)
-        (args.out / f"profile_{name}.txt").write_text(text)
+        _write(args.out / f"profile_{name}.txt", text)
         print(text)
-    (args.out / "profile.json").write_text(json.dumps(results, indent=1))
+    _write(args.out / "profile.json", json.dumps(results, indent=1))
 
 
 if __name__ == "__main__":

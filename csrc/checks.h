@@ -61,7 +61,10 @@ inline void check_upsample(const char* op, const at::Tensor& disparity, const at
 
 // conv_epilogue: x [B, C, ...] (at least 2-D), bias [C], residual (optional) shaped like x; one device, one dtype.
 inline void check_epilogue(const char* op, const at::Tensor& x, const at::Tensor& bias,
-                           const c10::optional<at::Tensor>& residual) {
+                           const c10::optional<at::Tensor>& residual, c10::optional<double> negative_slope) {
+  // The backward reads the activation's mask from the output's sign, which needs a slope >= 0.
+  TORCH_CHECK_VALUE(!negative_slope.has_value() || *negative_slope >= 0, op, ": negative_slope must be >= 0, got ",
+                    negative_slope.value_or(0.0));
   TORCH_CHECK_TYPE(at::isFloatingType(x.scalar_type()), op, ": x must be a floating tensor, got ", x.scalar_type());
   TORCH_CHECK_VALUE(x.dim() >= 2, op, ": x must be [B, C, ...], got ", x.sizes());
   check_floating(op, "bias", bias, 1);

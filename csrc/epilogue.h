@@ -16,8 +16,8 @@ struct EpilogueArgs {
 };
 
 inline EpilogueArgs epilogue_args(const char* op, const at::Tensor& x_in, const at::Tensor& bias,
-                                  const c10::optional<at::Tensor>& residual) {
-  check_epilogue(op, x_in, bias, residual);
+                                  const c10::optional<at::Tensor>& residual, c10::optional<double> negative_slope) {
+  check_epilogue(op, x_in, bias, residual, negative_slope);
   auto format = x_in.suggest_memory_format();
   const bool channels_last = format != at::MemoryFormat::Contiguous && x_in.is_contiguous(format);
   if (!channels_last) format = at::MemoryFormat::Contiguous;

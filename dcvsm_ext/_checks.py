@@ -80,7 +80,9 @@ def check_epilogue(x, bias, residual, negative_slope) -> None:
     """x: Tensor[B, C, ...]; bias: Tensor[C]; residual: None or shaped like x; negative_slope: None or >= 0."""
     if not isinstance(x, torch.Tensor):
         raise TypeError(f"x must be a torch.Tensor, got {type(x).__name__}")
-    check_tensor("x", x, max(x.dim(), 2))
+    check_tensor("x", x, x.dim())
+    if x.dim() < 2:
+        raise ValueError(f"x must be [B, C, ...] (at least 2-D), got shape {tuple(x.shape)}")
     check_tensor("bias", bias, 1)
     check_same("x", x, "bias", bias)
     if bias.shape[0] != x.shape[1]:

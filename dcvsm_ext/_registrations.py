@@ -31,7 +31,9 @@ def _volume_fake(channels_of, keeps_channels_last=False):
 
 
 def _pair_fake(grad_volume, left, right, *args):
-    return torch.empty_like(left), torch.empty_like(right)
+    # The backward kernels make their inputs contiguous, so the gradients are contiguous in any layout.
+    return (torch.empty(left.shape, dtype=left.dtype, device=left.device),
+            torch.empty(right.shape, dtype=right.dtype, device=right.device))
 
 
 torch.library.register_fake("dcvsm_ext::gwc_volume")(_volume_fake(lambda c, g: g, keeps_channels_last=True))

@@ -135,7 +135,7 @@ def context_upsample(disparity: torch.Tensor, weights: torch.Tensor) -> torch.Te
 def conv_epilogue(x: torch.Tensor, bias: torch.Tensor, residual: torch.Tensor | None = None,
                   negative_slope: float | None = None) -> torch.Tensor:
     """act(x + bias[c] + residual) as three torch ops: the bias add a convolution with bias does, the
-    residual add, then LeakyReLU(negative_slope) (none when None).
+    residual add, then LeakyReLU(negative_slope) (ReLU for 0, none when None).
 
     x: Tensor[B, C, ...]; bias: Tensor[C]; residual: None or shaped like x -> Tensor shaped like x.
     """
@@ -143,4 +143,6 @@ def conv_epilogue(x: torch.Tensor, bias: torch.Tensor, residual: torch.Tensor | 
     out = x + bias.view(1, -1, *(1,) * (x.dim() - 2))
     if residual is not None:
         out = out + residual
-    return out if negative_slope is None else F.leaky_relu(out, negative_slope)
+    if negative_slope is None:
+        return out
+    return F.relu(out) if negative_slope == 0 else F.leaky_relu(out, negative_slope)

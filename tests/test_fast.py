@@ -19,8 +19,9 @@ from torch import nn
 
 import dcvsmnet
 from dcvsmnet import VARIANTS, DCVSMNet
-from dcvsmnet.blocks import Conv3d, ConvBnAct
-from dcvsmnet.fast import FastDCVSMNet, _OneDNNConvAct, fold_batchnorm, optimize_for_inference
+from dcvsmnet.blocks import Conv3d, ConvBnAct, ResidualBlock
+from dcvsmnet.fast import (FastDCVSMNet, _ConvEpilogue, _FusedResidualBlock, _OneDNNConvAct, fold_batchnorm,
+                           optimize_for_inference)
 
 from conftest import devices
 from test_model import _images, _randomize_batchnorm, requires_ext
@@ -105,6 +106,24 @@ def test_onednn_conv_act_is_conv_then_act(conv, act):
     double = copy.deepcopy(fused).double()  # no float64 in oneDNN: the two modules, exactly
     reference = double.conv(x.double())
     assert torch.equal(double(x.double()), reference if act is None else act(reference))
+    if act is None:  # a ResidualBlock's second convolution: the shortcut summed inside the oneDNN call
+        residual = torch.randn(expected.shape)
+        torch.testing.assert_close(fused(x, residual=residual), expected + residual, rtol=1e-5, atol=1e-5)
+        assert torch.equal(double(x.double(), residual=residual.double()), reference + residual.double())
+
+
+@pytest.mark.parametrize("act", [nn.LeakyReLU(0.2), nn.ReLU(), None])
+@pytest.mark.parametrize("conv", [nn.Conv2d(8, 16, 3, 2, 1, bias=True), nn.ConvTranspose3d(8, 4, 4, 2, 1, bias=True)])
+def test_conv_epilogue_module_is_conv_then_act(conv, act):
+    """The CUDA (and CPU float64) fusion: the convolution without bias, then bias, residual and
+    activation in one `conv_epilogue`; in float64 exactly the modules' numbers."""
+    conv = copy.deepcopy(conv).double()
+    torch.manual_seed(0)
+    x = torch.randn(2, 8, *(6, 10, 12)[3 - conv.weight.dim() + 2:], dtype=torch.float64)
+    fused, plain = _ConvEpilogue(conv, act), conv(x)
+    assert torch.equal(fused(x), plain if act is None else act(plain))
+    residual = torch.randn(plain.shape, dtype=torch.float64)
+    assert torch.equal(fused(x, residual=residual), (plain + residual) if act is None else act(plain + residual))
 
 
 # ---- the fast network against the eager one --------------------------------------------------------
@@ -186,6 +205,10 @@ def test_the_fast_network_is_transformed(small_model):
     # CPU: every plain convolution with its activation is one oneDNN call; transposed ones stay.
     plain = [m for m in small_model.modules() if isinstance(m, ConvBnAct) and not m.conv.transposed]
     assert len(plain) > 90 and sum(isinstance(m, _OneDNNConvAct) for m in net.modules()) == len(plain)
+    # Every residual sum is inside its block's second convolution.
+    blocks = sum(isinstance(m, ResidualBlock) for m in small_model.modules())
+    assert blocks == 25 and sum(isinstance(m, _FusedResidualBlock) for m in net.modules()) == blocks
+    assert not any(isinstance(m, ResidualBlock) for m in net.modules())
     assert all(m.conv.transposed for m in net.modules() if isinstance(m, ConvBnAct))
     for p in net.parameters():
         assert not p.requires_grad

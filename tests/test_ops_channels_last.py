@@ -150,6 +150,28 @@ def test_opcheck_channels_last(op):
 
 
 @pytest.mark.parametrize("op", OPS)
+def test_opcheck_backward_of_channels_last_inputs(op):
+    """The backward ops make their inputs contiguous and return contiguous gradients: the fake kernel
+    must say so for NHWC inputs too (else compiled training graphs assert on strides)."""
+    left, right = (nhwc(t) for t in features((2, 4, 2, 4, 3, 5), torch.float64, seed=8))
+    grad = torch.randn(2, 2, 4, 3, 5, dtype=torch.float64).contiguous(memory_format=CL3D)
+    torch.library.opcheck(getattr(torch.ops.dcvsm_ext, f"{op}_backward").default, (grad, left, right, 4, 2))
+
+
+@pytest.mark.parametrize("op", OPS)
+def test_compiled_backward_on_channels_last_inputs(op):
+    left, right = (nhwc(t).requires_grad_(True) for t in features((1, 6, 3, 5, 3, 7), torch.float64, seed=9))
+
+    def loss(l, r):
+        return (getattr(dcvsm_ext, op)(l, r, 5, 3) ** 2).sum()
+
+    compiled = torch.autograd.grad(torch.compile(loss, fullgraph=True, dynamic=False)(left, right), (left, right))
+    eager = torch.autograd.grad(loss(left, right), (left, right))
+    for c, e in zip(compiled, eager):
+        torch.testing.assert_close(c, e, rtol=1e-12, atol=1e-12)
+
+
+@pytest.mark.parametrize("op", OPS)
 def test_compile_channels_last_matches_eager(op):
     """The op on NHWC inputs inside a compiled graph, followed by a slice and pointwise ops (which
     compiled and eager code round alike)."""

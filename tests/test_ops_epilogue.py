@@ -55,7 +55,38 @@ def test_matches_reference_bit_for_bit(device, case):
 def test_large_tensors_split_across_threads(device, layout):
     """Larger than a CPU thread's share (16384 elements), with chunks starting mid-channel-run."""
     x, bias, residual = inputs((3, 5, 37, 61), torch.float32, device, 5, layout)
-    assert torch.equal(dcvsm_ext.conv_epilogue(x, bias, residual, 0.01), reference.conv_epilogue(x, bias, residual, 0.01))
+    threads = torch.get_num_threads()
+    torch.set_num_threads(3)  # several chunks even on a one-core machine
+    try:
+        out = dcvsm_ext.conv_epilogue(x, bias, residual, 0.01)
+    finally:
+        torch.set_num_threads(threads)
+    assert torch.equal(out, reference.conv_epilogue(x, bias, residual, 0.01))
+
+
+@pytest.mark.parametrize("device", devices())
+@pytest.mark.parametrize("layout", ["contiguous", "channels_last", "strided"])
+def test_residual_in_another_layout(device, layout):
+    """The residual is read in x's layout whatever its own (a copy when they differ)."""
+    x, bias, residual = inputs((2, 6, 5, 7), torch.float32, device, 6, "channels_last")
+    other = {"contiguous": residual.contiguous(), "channels_last": residual.contiguous(memory_format=torch.channels_last),
+             "strided": residual.new_zeros(2, 6, 5, 14)[..., ::2].copy_(residual)}[layout]
+    assert torch.equal(dcvsm_ext.conv_epilogue(x, bias, other, 0.1), reference.conv_epilogue(x, bias, residual, 0.1))
+
+
+@pytest.mark.parametrize("device", devices())
+@pytest.mark.parametrize("slope", [None, 0.0, 0.1])
+def test_special_values(device, slope):
+    """NaN stays NaN; ReLU (slope 0) of -inf is 0 as nn.ReLU gives (v * 0 would be NaN); LeakyReLU of
+    -inf is -inf; infinities pass without activation."""
+    x = torch.tensor([[float("-inf"), float("nan"), -1.0, 0.0, 2.0, float("inf")]], device=device)
+    out = dcvsm_ext.conv_epilogue(x.view(1, 1, 6), torch.zeros(1, device=device), None, slope).view(-1)
+    expected = {None: [float("-inf"), float("nan"), -1.0, 0.0, 2.0, float("inf")],
+                0.0: [0.0, float("nan"), 0.0, 0.0, 2.0, float("inf")],
+                0.1: [float("-inf"), float("nan"), -0.1, 0.0, 2.0, float("inf")]}[slope]
+    torch.testing.assert_close(out.cpu(), torch.tensor(expected), equal_nan=True)
+    if slope == 0.0:
+        torch.testing.assert_close(out.cpu(), torch.relu(x.view(-1)).cpu(), equal_nan=True)
 
 
 @pytest.mark.parametrize("device", devices())
@@ -113,24 +144,41 @@ def test_compile_matches_eager(device):
 
 @pytest.mark.cuda
 @pytest.mark.skipif(not (torch.cuda.is_available() and dcvsm_ext.has_cuda()), reason="needs a CUDA build and GPU")
-@pytest.mark.parametrize("dtype", [torch.float16, torch.bfloat16])
+@pytest.mark.parametrize("dtype", [torch.float16, torch.bfloat16, torch.float32])
 @pytest.mark.parametrize("offset", [0, 1], ids=["aligned", "unaligned"])
-def test_half_precision_on_cuda(dtype, offset):
-    """Summed in float32 and rounded once: within one rounding of the exact float64 result, on sizes
-    that are not a multiple of the 4-element vectors, from aligned and unaligned storage."""
+@pytest.mark.parametrize("layout", ["contiguous", "channels_last"])
+@pytest.mark.parametrize("slope", [None, 0.0, 0.01])
+def test_vector_and_scalar_paths_on_cuda(dtype, offset, layout, slope):
+    """Aligned storage takes the vector accesses, storage offset by one element the scalar ones, on
+    sizes that are not a multiple of the vectors; 16-bit types are summed in float32 and rounded
+    once (within one rounding of the exact result), float32 is the torch ops' exactly."""
     x, bias, residual = inputs((2, 5, 3, 7), torch.float64, "cuda", 4, "contiguous")
     flat = torch.zeros(offset + x.numel(), dtype=dtype, device="cuda")
-    x16 = flat[offset:].view(x.shape).copy_(x)
-    out = dcvsm_ext.conv_epilogue(x16, bias.to(dtype), residual.to(dtype), 0.01)
-    exact = reference.conv_epilogue(x16.double(), bias.to(dtype).double(), residual.to(dtype).double(), 0.01)
-    eps = torch.finfo(dtype).eps
-    assert out.dtype == dtype
-    assert ((out.double() - exact).abs() <= eps * exact.abs() + 1e-6).all()
+    xs = flat[offset:].view(x.shape).copy_(x)
+    if layout == "channels_last":  # a dense NHWC tensor on the offset storage
+        xs = flat[offset:].view(2, 3, 7, 5).copy_(x.permute(0, 2, 3, 1)).permute(0, 3, 1, 2)
+    out = dcvsm_ext.conv_epilogue(xs, bias.to(dtype), residual.to(dtype), slope)
+    exact = reference.conv_epilogue(xs.double(), bias.to(dtype).double(), residual.to(dtype).double(), slope)
+    assert out.dtype == dtype and out.shape == x.shape
+    if dtype == torch.float32:
+        assert torch.equal(out, reference.conv_epilogue(xs, bias.to(dtype), residual.to(dtype), slope))
+    else:
+        eps = torch.finfo(dtype).eps
+        assert ((out.double() - exact).abs() <= eps * exact.abs() + 1e-6).all()
+
+
+@pytest.mark.cuda
+@pytest.mark.skipif(not (torch.cuda.is_available() and dcvsm_ext.has_cuda()), reason="needs a CUDA build and GPU")
+def test_unaligned_residual_on_cuda():
+    x, bias, residual = inputs((2, 5, 3, 8), torch.float32, "cuda", 7, "contiguous")
+    flat = torch.zeros(1 + residual.numel(), device="cuda")
+    shifted = flat[1:].view(residual.shape).copy_(residual)
+    assert torch.equal(dcvsm_ext.conv_epilogue(x, bias, shifted, 0.01), reference.conv_epilogue(x, bias, residual, 0.01))
 
 
 @pytest.mark.parametrize("args,error,match", [
     (lambda x, b: (x.long(), b), TypeError, "x must be a floating tensor"),
-    (lambda x, b: (x[0, 0, 0], b), ValueError, "x must be a 2-D tensor"),
+    (lambda x, b: (x[0, 0, 0], b), ValueError, "x must be \\[B, C, ...\\] \\(at least 2-D\\), got shape \\(5,\\)"),
     (lambda x, b: (x, b[:2]), ValueError, "bias must have one value per channel of x \\(3\\)"),
     (lambda x, b: (x, b.view(1, 3)), ValueError, "bias must be a 1-D tensor"),
     (lambda x, b: (x, b.double()), TypeError, "x and bias must have the same dtype"),

@@ -8,9 +8,15 @@
 namespace dcvsm_ext {
 namespace {
 
+// LeakyReLU as torch computes it, and for slope 0 ReLU's 0 even at -inf (where v * 0 would be NaN).
+template <typename T>
+inline T activation(T v, T slope) {
+  return v > T(0) || v != v ? v : (slope == T(0) ? T(0) : v * slope);
+}
+
 at::Tensor conv_epilogue(const at::Tensor& x_in, const at::Tensor& bias_in, const c10::optional<at::Tensor>& residual_in,
                          c10::optional<double> negative_slope) {
-  auto a = epilogue_args("conv_epilogue", x_in, bias_in, residual_in);
+  auto a = epilogue_args("conv_epilogue", x_in, bias_in, residual_in, negative_slope);
   const int64_t n = a.x.numel(), C = a.channels, inner = a.inner;
   if (n == 0) return a.out;
   AT_DISPATCH_FLOATING_TYPES(a.x.scalar_type(), "conv_epilogue", [&] {
@@ -26,7 +32,7 @@ at::Tensor conv_epilogue(const at::Tensor& x_in, const at::Tensor& bias_in, cons
       for (int64_t i = begin; i < end; ++i) {
         scalar_t v = x[i] + bias[c];
         if (residual) v = v + residual[i];
-        out[i] = act && !(v > 0) ? v * slope : v;
+        out[i] = act ? activation(v, slope) : v;
         if (++r == inner) {
           r = 0;
           if (++c == C) c = 0;

@@ -1,6 +1,7 @@
 // The loop shared by the correlation-like volumes on the CPU (gwc, gwc_subtract, norm_correlation):
 //   volume[b, g, d, y, x] = scale * sum over the channels c of group g of cost(left[b, c, y, x], right[b, c, y, x - d])
-// for x >= d, and 0 for x < d. The forward takes two layouts:
+// for x >= d, and 0 for x < d. The forward takes two layouts (gwc and gwc_subtract; norm_correlation
+// makes its normalised inputs contiguous and always takes the first):
 //   NCHW inputs -> a contiguous NCDHW volume; one task per (batch, group, row) reads the rows in place.
 //   NHWC inputs -> a channels_last_3d volume ([B][D][H][W][G] in memory), no layout copies on either
 //     side; one task per (batch, row) first transposes that row of both inputs into [c][x][g] buffers.

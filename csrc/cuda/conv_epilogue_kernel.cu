@@ -15,6 +15,13 @@ using cuda::ceil_div;
 using cuda::current_stream;
 
 constexpr int kThreads = 256;
+
+// LeakyReLU as torch computes it, and for slope 0 ReLU's 0 even at -inf (where v * 0 would be NaN).
+template <typename T>
+__device__ __forceinline__ T activation(T v, T slope) {
+  return v > T(0) || v != v ? v : (slope == T(0) ? T(0) : v * slope);
+}
+
 constexpr int kPerThread = 4;
 
 // Thread t: elements [4 t, 4 t + 4) of the dense tensor, with 16-byte (8 for 16-bit types) accesses
@@ -43,7 +50,7 @@ __global__ void epilogue_kernel(const scalar_t* __restrict__ x, const scalar_t* 
   for (int t = 0; t < kPerThread; ++t) {
     acc_t v = static_cast<acc_t>(xs.v[t]) + static_cast<acc_t>(bias[c]);
     if (kResidual) v = v + static_cast<acc_t>(rs.v[t]);
-    result.v[t] = static_cast<scalar_t>(act && !(v > acc_t(0)) ? v * slope : v);
+    result.v[t] = static_cast<scalar_t>(act ? activation(v, slope) : v);
     if (++r == inner) {
       r = 0;
       if (++c == channels) c = 0;
@@ -68,7 +75,7 @@ at::Tensor conv_epilogue(const at::Tensor& x_in, const at::Tensor& bias_in, cons
   const char* op = "conv_epilogue";
   cuda::check_cuda(op, "x", x_in);
   const c10::cuda::CUDAGuard guard(x_in.device());
-  auto a = epilogue_args(op, x_in, bias_in, residual_in);
+  auto a = epilogue_args(op, x_in, bias_in, residual_in, negative_slope);
   const int64_t n = a.x.numel();
   if (n == 0) return a.out;
   const auto blocks = cuda::grid_size(op, ceil_div(ceil_div(n, kPerThread), kThreads));

@@ -97,7 +97,7 @@ def _has_onednn_fusion() -> bool:
 
 class _OneDNNConvAct(nn.Module):
     """A folded ConvBnAct (plain 2-D or 3-D convolution, then its activation if any) as one oneDNN
-    call that applies bias, a residual sum (when given, without activation) and activation while the
+    call that applies bias, a residual sum (when given; only where there is no activation) or the activation while the
     output is in cache: the ops inductor uses on the CPU. Elsewhere (another device, float64) it runs
     the modules.
 
@@ -128,7 +128,6 @@ class _OneDNNConvAct(nn.Module):
         conv = (list(c.padding), list(c.stride), list(c.dilation), c.groups)
         if residual is None:
             return torch.ops.mkldnn._convolution_pointwise(x, c.weight, c.bias, *conv, self.attr, self.scalars, "")
-        assert self.act is None, "a residual sum is fused only into a convolution without activation"
         residual = residual.to(dtype=x.dtype, memory_format=layout)
         return torch.ops.mkldnn._convolution_pointwise.binary(x, residual, c.weight, c.bias, *conv, "add", None,
                                                               None, [], None)
@@ -169,7 +168,7 @@ class _ConvEpilogue(nn.Module):
     def forward(self, x: torch.Tensor, residual: torch.Tensor | None = None) -> torch.Tensor:
         c = self.conv
         if c.transposed:
-            transposed = F.conv_transpose2d if c.weight.dim() == 4 else F.conv_transpose3d
+            transposed = {4: F.conv_transpose2d, 5: F.conv_transpose3d}[c.weight.dim()]
             y = transposed(x, c.weight, None, c.stride, c.padding, c.output_padding, c.groups, c.dilation)
         else:
             y = c._conv_forward(x, c.weight, None)
@@ -205,10 +204,15 @@ class _FusedResidualBlock(nn.Module):
 
 
 def _fuse_residual_sums(net: nn.Module) -> None:
-    """In place: every ResidualBlock whose second convolution is a fused one becomes a `_FusedResidualBlock`."""
+    """In place: every ResidualBlock whose second convolution is a fused one without activation (the sum
+    comes after the convolution, before any activation) becomes a `_FusedResidualBlock`."""
+    def takes_residual(conv):
+        return (isinstance(conv, _OneDNNConvAct) and conv.act is None
+                or isinstance(conv, _ConvEpilogue) and conv.negative_slope is None)
+
     for parent in list(net.modules()):
         for name, child in list(parent.named_children()):
-            if isinstance(child, ResidualBlock) and isinstance(child.conv2, (_OneDNNConvAct, _ConvEpilogue)):
+            if isinstance(child, ResidualBlock) and takes_residual(child.conv2):
                 setattr(parent, name, _FusedResidualBlock(child))
 
 
@@ -361,8 +365,9 @@ def optimize_for_inference(model: DCVSMNet, *, dtype: torch.dtype = torch.float3
     cuda_graphs: replay one CUDA graph per input shape, up to `max_graphs` shapes (others run eagerly).
     channels_last: NHWC / NDHWC layouts (default); False keeps PyTorch's NCHW (CUDA; on the CPU
       oneDNN runs NHWC either way).
-    compile: also `torch.compile` the network (fuses the bias adds, activations and residual sums;
-      the first call of each shape compiles, which takes minutes). Off by default.
+    compile: also `torch.compile` the network (fuses the remaining element-wise work around the
+      convolutions and the fused ops; the first call of each shape compiles, which takes minutes).
+      Off by default; not yet measured against the default path.
     """
     if not isinstance(model, DCVSMNet):
         raise ValueError(f"model must be a DCVSMNet, got {type(model).__name__}")
@@ -394,7 +399,7 @@ def optimize_for_inference(model: DCVSMNet, *, dtype: torch.dtype = torch.float3
     net.use_onednn(device.type == "cpu" and dtype == torch.float32)  # oneDNN takes bfloat16 by itself
     if device.type == "cpu" and dtype in (torch.float32, torch.bfloat16) and _has_onednn_fusion():
         _fuse_conv_activations(net)
-    else:
+    elif device.type == "cuda" or dtype in (torch.float32, torch.float64):  # the CPU epilogue: float32/64
         _fuse_conv_epilogues(net)
     _fuse_residual_sums(net)
     net.to(dtype)  # bfloat16/float16 weights too: autocast then casts only activations that enter as float32
