@@ -8,9 +8,13 @@
 #include "../epilogue.h"
 #include "cuda_utils.cuh"
 
+// Not self-contained (needs c10 macros and <cstdint>), hence after the headers above.
+#include <ATen/cuda/detail/IntegerDivider.cuh>
+
 namespace dcvsm_ext {
 namespace {
 
+using at::cuda::detail::IntDivider;
 using cuda::ceil_div;
 using cuda::current_stream;
 
@@ -22,52 +26,72 @@ __device__ __forceinline__ T activation(T v, T slope) {
   return v > T(0) || v != v ? v : (slope == T(0) ? T(0) : v * slope);
 }
 
-constexpr int kPerThread = 4;
+// 16 consecutive bytes, moved as one access: 4 floats, 8 halves / bfloat16, 2 doubles.
+template <typename T>
+struct alignas(16) Pack {
+  static constexpr int kSize = 16 / sizeof(T);
+  T v[kSize];
+};
 
-// Thread t: elements [4 t, 4 t + 4) of the dense tensor, with 16-byte (8 for 16-bit types) accesses
-// where `vectorised` (the three pointers aligned); the channel is stepped along from the first element.
-template <typename scalar_t, bool kResidual, bool kVectorised>
-__global__ void epilogue_kernel(const scalar_t* __restrict__ x, const scalar_t* __restrict__ bias,
-                                const scalar_t* __restrict__ residual, scalar_t* __restrict__ out, int64_t n,
-                                int64_t channels, int64_t inner, bool act, at::opmath_type<scalar_t> slope) {
+// Thread t: elements [k t, k t + k) of the dense tensor, k = Pack::kSize, as 16-byte accesses where
+// `aligned` (x, residual and out all on 16-byte boundaries) and the k elements are all inside, else
+// element by element. The work per element has to stay small for the 16-bit types (8 elements per
+// access), so the channel is divided out once per thread and stepped along, and index_t is 32-bit
+// whenever n allows, which makes the two divisions a multiply-shift each (IntDivider<unsigned int>).
+template <typename scalar_t, typename index_t, bool kResidual>
+__global__ void __launch_bounds__(kThreads)
+    epilogue_kernel(const scalar_t* __restrict__ x, const scalar_t* __restrict__ bias,
+                    const scalar_t* __restrict__ residual, scalar_t* __restrict__ out, index_t n,
+                    IntDivider<index_t> by_inner, IntDivider<index_t> by_channels, bool aligned, bool act,
+                    at::opmath_type<scalar_t> slope) {
   using acc_t = at::opmath_type<scalar_t>;
-  const int64_t first = (blockIdx.x * int64_t(blockDim.x) + threadIdx.x) * kPerThread;
+  using P = Pack<scalar_t>;
+  constexpr int k = P::kSize;
+  // No wrap-around: the grid ends less than one block of packs past n, below 2^32 for 32-bit indices.
+  const index_t first = (index_t(blockIdx.x) * kThreads + threadIdx.x) * k;
   if (first >= n) return;
-  int64_t c = (first / inner) % channels, r = first % inner;
-  const bool full = first + kPerThread <= n;
-  cuda::Vec4<scalar_t> xs, rs, result;
-  if (kVectorised && full) {
-    xs = cuda::load4(x + first);
-    if (kResidual) rs = cuda::load4(residual + first);
+  const index_t inner = by_inner.divisor, channels = by_channels.divisor;
+  const auto run = by_inner.divmod(first);  // first < n <= INT32_MAX, as IntDivider<unsigned int> needs
+  index_t r = run.mod, c = by_channels.mod(run.div);
+  const index_t left = n - first;  // elements of this thread inside the tensor: k unless it is the last
+  const bool whole = aligned && left >= index_t(k);
+  P xs, rs, result;
+  if (whole) {
+    xs = *reinterpret_cast<const P*>(x + first);
+    if (kResidual) rs = *reinterpret_cast<const P*>(residual + first);
   } else {
 #pragma unroll
-    for (int t = 0; t < kPerThread; ++t) {
-      xs.v[t] = first + t < n ? x[first + t] : scalar_t(0);
-      if (kResidual) rs.v[t] = first + t < n ? residual[first + t] : scalar_t(0);
+    for (int t = 0; t < k; ++t) {
+      xs.v[t] = rs.v[t] = scalar_t(0);
+      if (index_t(t) < left) {
+        xs.v[t] = x[first + t];
+        if (kResidual) rs.v[t] = residual[first + t];
+      }
     }
   }
 #pragma unroll
-  for (int t = 0; t < kPerThread; ++t) {
+  for (int t = 0; t < k; ++t) {
+    // bias is read through the read-only cache (const __restrict__): a few lines, hit by every thread.
     acc_t v = static_cast<acc_t>(xs.v[t]) + static_cast<acc_t>(bias[c]);
     if (kResidual) v = v + static_cast<acc_t>(rs.v[t]);
     result.v[t] = static_cast<scalar_t>(act ? activation(v, slope) : v);
-    if (++r == inner) {
+    if (++r == inner) {  // c stays in [0, channels) even past n, so the padding reads a real bias
       r = 0;
       if (++c == channels) c = 0;
     }
   }
-  if (kVectorised && full) {
-    cuda::store4(out + first, result);
+  if (whole) {
+    *reinterpret_cast<P*>(out + first) = result;
   } else {
 #pragma unroll
-    for (int t = 0; t < kPerThread; ++t)
-      if (first + t < n) out[first + t] = result.v[t];
+    for (int t = 0; t < k; ++t)
+      if (index_t(t) < left) out[first + t] = result.v[t];
   }
 }
 
 template <typename scalar_t>
-bool aligned(const scalar_t* p) {
-  return reinterpret_cast<uintptr_t>(p) % sizeof(cuda::Vec4<scalar_t>) == 0;
+bool aligned16(const scalar_t* p) {
+  return reinterpret_cast<uintptr_t>(p) % sizeof(Pack<scalar_t>) == 0;
 }
 
 at::Tensor conv_epilogue(const at::Tensor& x_in, const at::Tensor& bias_in, const c10::optional<at::Tensor>& residual_in,
@@ -78,7 +102,6 @@ at::Tensor conv_epilogue(const at::Tensor& x_in, const at::Tensor& bias_in, cons
   auto a = epilogue_args(op, x_in, bias_in, residual_in, negative_slope);
   const int64_t n = a.x.numel();
   if (n == 0) return a.out;
-  const auto blocks = cuda::grid_size(op, ceil_div(ceil_div(n, kPerThread), kThreads));
   DCVSM_DISPATCH_FLOATING_TYPES(a.x.scalar_type(), "conv_epilogue", [&] {
     using acc_t = at::opmath_type<scalar_t>;
     const scalar_t* x = a.x.const_data_ptr<scalar_t>();
@@ -87,15 +110,22 @@ at::Tensor conv_epilogue(const at::Tensor& x_in, const at::Tensor& bias_in, cons
     scalar_t* out = a.out.mutable_data_ptr<scalar_t>();
     const bool act = negative_slope.has_value();
     const auto slope = static_cast<acc_t>(act ? *negative_slope : 0.0);
-    const bool vectorised = aligned(x) && aligned(out) && (residual == nullptr || aligned(residual));
-    const auto launch = [&](auto kernel) {
-      kernel<<<blocks, kThreads, 0, current_stream()>>>(x, bias, residual, out, n, a.channels, a.inner, act, slope);
+    const bool aligned = aligned16(x) && aligned16(out) && (residual == nullptr || aligned16(residual));
+    const auto blocks = cuda::grid_size(op, ceil_div(ceil_div(n, Pack<scalar_t>::kSize), kThreads));
+    const auto launch = [&](auto index) {
+      using index_t = decltype(index);
+      const auto kernel =
+          residual != nullptr ? &epilogue_kernel<scalar_t, index_t, true> : &epilogue_kernel<scalar_t, index_t, false>;
+      kernel<<<blocks, kThreads, 0, current_stream()>>>(
+          x, bias, residual, out, static_cast<index_t>(n), IntDivider<index_t>(static_cast<index_t>(a.inner)),
+          IntDivider<index_t>(static_cast<index_t>(a.channels)), aligned, act, slope);
       C10_CUDA_KERNEL_LAUNCH_CHECK();
     };
-    if (residual != nullptr)
-      vectorised ? launch(epilogue_kernel<scalar_t, true, true>) : launch(epilogue_kernel<scalar_t, true, false>);
+    // inner, channels <= n; n <= INT32_MAX keeps every index (and IntDivider's dividends) in range.
+    if (n <= std::numeric_limits<int32_t>::max())
+      launch(0u);
     else
-      vectorised ? launch(epilogue_kernel<scalar_t, false, true>) : launch(epilogue_kernel<scalar_t, false, false>);
+      launch(int64_t{0});
   });
   return a.out;
 }

@@ -188,6 +188,40 @@ def _fuse_conv_epilogues(net: nn.Module) -> None:
                 setattr(parent, name, _ConvEpilogue(child, None))
 
 
+# ---- CUDA, 16 bits: the few convolutions that are faster in float32 -------------------------------
+
+class _InFloat32(nn.Module):
+    """`module` run in float32 with autocast off (its weights are kept in float32).
+
+    Under bfloat16/float16 the 3-D convolutions with a channel count that is not a multiple of 8 find
+    no tensor-core kernel in cuDNN and fall to slow generic ones (the 16 -> 1 transposed convolution
+    of each hourglass and the 1- and 20-channel stems: 1.7 ms of a bf16 forward at 384x1248 on an
+    H200, against about 0.7 ms for the same layers in float32 with TF32; benchmarks/profile_fast.py).
+    """
+
+    def __init__(self, module: nn.Module) -> None:
+        super().__init__()
+        self.module = module
+
+    def forward(self, x: torch.Tensor, *args, **kwargs) -> torch.Tensor:
+        with torch.autocast(x.device.type, enabled=False):
+            return self.module(x.float(), *args, **kwargs)
+
+
+def _keep_in_float32(net: nn.Module) -> list[_InFloat32]:
+    """In place: wraps every 3-D convolution module (folded, fused or bare ConvBnAct) whose input or
+    output channel count is not a multiple of 8 in `_InFloat32`; returns the wrappers."""
+    wrapped = []
+    for parent in list(net.modules()):
+        for name, child in list(parent.named_children()):
+            conv = getattr(child, "conv", None)
+            if (isinstance(child, (_ConvEpilogue, ConvBnAct)) and isinstance(conv, nn.modules.conv._ConvNd)
+                    and conv.weight.dim() == 5 and (conv.in_channels % 8 or conv.out_channels % 8)):
+                wrapped.append(_InFloat32(child))
+                setattr(parent, name, wrapped[-1])
+    return wrapped
+
+
 # ---- both: the residual sums inside the convolutions ----------------------------------------------
 
 class _FusedResidualBlock(nn.Module):
@@ -402,7 +436,12 @@ def optimize_for_inference(model: DCVSMNet, *, dtype: torch.dtype = torch.float3
     elif device.type == "cuda" or dtype in (torch.float32, torch.float64):  # the CPU epilogue: float32/64
         _fuse_conv_epilogues(net)
     _fuse_residual_sums(net)
+    in_float32 = _keep_in_float32(net) if device.type == "cuda" and dtype in _LOW_PRECISION else []
+    float32_weights = [[p.data.float() for p in m.parameters()] for m in in_float32]
     net.to(dtype)  # bfloat16/float16 weights too: autocast then casts only activations that enter as float32
+    for m, weights in zip(in_float32, float32_weights):
+        for p, weight in zip(m.parameters(), weights):
+            p.data = weight
     for m in net.modules():
         if isinstance(m, (nn.LeakyReLU, nn.ReLU)):
             m.inplace = True  # each activation follows a convolution whose output nothing else reads
