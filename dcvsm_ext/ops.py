@@ -1,8 +1,9 @@
 """The fused ops: typed wrappers around torch.ops.dcvsm_ext.* that check their arguments.
 
 Each computes the same numbers as its namesake in `dcvsm_ext.reference` (up to float rounding), in one
-pass and without a Python loop, with a fused backward. They work under autograd, torch.compile
-(fullgraph) and torch.library.opcheck. CPU: float32 and float64; CUDA: also float16 and bfloat16.
+pass and without a Python loop, with a fused backward (conv_epilogue's backward is an element-wise
+mask and a sum, in torch ops). They work under autograd, torch.compile (fullgraph) and
+torch.library.opcheck. CPU: float32 and float64; CUDA: also float16 and bfloat16.
 """
 
 from __future__ import annotations

@@ -97,9 +97,9 @@ def _has_onednn_fusion() -> bool:
 
 class _OneDNNConvAct(nn.Module):
     """A folded ConvBnAct (plain 2-D or 3-D convolution, then its activation if any) as one oneDNN
-    call that applies bias, a residual sum (when given; only where there is no activation) or the activation while the
-    output is in cache: the ops inductor uses on the CPU. Elsewhere (another device, float64) it runs
-    the modules.
+    call that applies the bias and the activation, or the bias and a residual sum (a block without
+    activation), while the output is in cache: the ops inductor uses on the CPU. Elsewhere (another
+    device, float64) it runs the modules.
 
     x: Tensor[B, C_in, (D,) H, W] (, residual shaped like the output) -> Tensor[B, C_out, (D',) H', W'],
     channels-last
