@@ -3,7 +3,9 @@
 #
 #   OUT=/tmp/out MINUTES=6 bash benchmarks/gpu_pretrain.sh           (first call: measures, then trains)
 #   OUT=/tmp/out MINUTES=9 RESUME=1 bash benchmarks/gpu_pretrain.sh  (later calls: resume the run)
-#   INIT=python/dcvsmnet/weights/dcvsmnet_procedural.pt ...            (a new run from the shipped weights)
+#   INIT=python/dcvsmnet/weights/dcvsmnet_procedural.pt ...            (a new run from the shipped weights;
+#                                                                      resumed calls need INIT too; LR=5e-4 ...
+#                                                                      sets the initial learning rate)
 #
 # The first call builds the extension, times a training step (fp32 and bf16, benchmarks/bench_train.py)
 # and the generator (benchmarks/bench_procedural.py), picks the precision with the most steps per second
@@ -57,6 +59,7 @@ epoch_size = max(8, steps * 8 // 60 // 8 * 8)  # 60 epochs of batch-8 steps
 print(("--bf16 " if bf16 else "") + f"--epoch-size {epoch_size}")
 print(f"speed {speed} -> {'bf16' if bf16 else 'fp32'}, {steps} steps planned", file=sys.stderr)
 EOF
+  [ -n "${LR:-}" ] && echo "--lr $LR" >>"$RUN/args.txt"  # e.g. a lower start when continuing from INIT
   cp "$RUN/args.txt" "$OUT/args.txt"
 elif [ ! -f "$RUN/train_state.pt" ]; then
   cat transfer/state.part-* >"$RUN/train_state.pt" && tar -xzf transfer/run.tar.gz -C "$RUN" ./args.txt ./log.jsonl \

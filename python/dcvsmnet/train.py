@@ -16,6 +16,7 @@ and writes checkpoints.
 
 from __future__ import annotations
 
+import concurrent.futures
 import dataclasses
 import json
 import math
@@ -326,11 +327,13 @@ class Trainer:
         c, p = self.config, self.process
         steps = self.steps_per_epoch()
         if c.dataset == "procedural":
-            for position in range(self.position, steps):
+            def batch_at(position):
                 numbers = scene_numbers(self.epoch * steps + position, c.batch_size, p.rank, p.world_size)
                 scene = generate([_training_seed(c.seed, n) for n in numbers], *c.crop, max_disp=c.max_disp,
                                  device=p.device)
-                yield _augment_batch(scene, c.seed, self.epoch, numbers[0], self.schedule.occlusion_patch_probability)
+                return _augment_batch(scene, c.seed, self.epoch, numbers[0], self.schedule.occlusion_patch_probability)
+
+            yield from _one_ahead(batch_at, range(self.position, steps), p.device)
             return
         sampler = torch.utils.data.DistributedSampler(self.train_set, p.world_size, p.rank, shuffle=True,
                                                       seed=c.seed, drop_last=True)
@@ -566,6 +569,43 @@ def _augment_batch(scene: dict, seed: int, epoch: int, first: int, patch_probabi
                        _sample_generator(seed, epoch, first + i), patch_probability)
                for i in range(scene["left"].shape[0])]
     return {key: torch.stack(views) for key, views in zip(("left", "right", "disparity"), zip(*samples))}
+
+
+def _one_ahead(make, items, device: torch.device):
+    """make(item) for each item, the next one made in a background thread while the caller works on the
+    current one: drawing and rendering a procedural batch (CPU scene drawing, then GPU rendering, 48 ms
+    of a 194 ms step at batch 8 on an H200) overlap the training step instead of preceding it. On CUDA
+    the thread renders on its own stream; the caller's stream waits for it before using a batch. The
+    batches are the same as made in line: each is a function of its item alone."""
+    side = torch.cuda.Stream(device) if device.type == "cuda" else None
+
+    def produce(item):
+        if side is None:
+            return make(item), None
+        with torch.cuda.stream(side):
+            batch = make(item)
+            done = torch.cuda.Event()
+            done.record(side)
+        return batch, done
+
+    def hand_over(made):
+        batch, done = made
+        if done is not None:
+            stream = torch.cuda.current_stream(device)
+            stream.wait_event(done)
+            for tensor in batch.values():
+                tensor.record_stream(stream)  # the side stream's allocations are now used on this one
+        return batch
+
+    with concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="dcvsm-batches") as pool:
+        pending = None
+        for item in items:
+            ahead = pool.submit(produce, item)
+            if pending is not None:
+                yield hand_over(pending.result())
+            pending = ahead
+        if pending is not None:
+            yield hand_over(pending.result())
 
 
 def _progress(total: int, done: int, label: str):
