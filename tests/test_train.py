@@ -16,6 +16,8 @@ from dcvsmnet import io
 from dcvsmnet.train import (LOG_FILE, STATE_FILE, TrainConfig, Trainer, color_jitter, occlusion_patch, scene_numbers,
                             train)
 
+from conftest import devices
+
 TINY = dict(max_disp=32, batch_size=2, crop=(64, 128), val_size=2, workers=0, log_every=1)
 
 
@@ -191,3 +193,32 @@ def test_bf16_mixed_precision_steps_train(tmp_path):
     assert all(np.isfinite(losses)) and losses[-1] < losses[0], losses
     assert all(p.dtype == torch.float32 for p in trainer.model.parameters())  # float32 master weights
     assert any(not torch.equal(a, b) for a, b in zip(before, trainer.model.parameters()))
+
+
+@pytest.mark.parametrize("device", devices())
+def test_batches_made_ahead_are_the_batches_made_in_line(tmp_path, device):
+    """`Trainer.batches` makes the next procedural batch in a background thread (on CUDA on its own
+    stream): the batches, consumed with GPU work in between, are those of `_one_ahead`'s in-line twin."""
+    trainer = Trainer(TrainConfig("procedural", str(tmp_path), epoch_size=8, device=device, **TINY))
+    ahead = []
+    for batch in trainer.batches():
+        ahead.append({k: v.clone() for k, v in batch.items()})
+        torch.randn(512, 512, device=device).matmul(torch.randn(512, 512, device=device))  # the "step"
+    in_line = []
+    for position in range(trainer.steps_per_epoch()):
+        trainer.position = position
+        in_line.append(next(iter(_one_ahead_off(trainer))))
+    assert len(ahead) == len(in_line) == trainer.steps_per_epoch()
+    for a, b in zip(ahead, in_line):
+        assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+
+
+def _one_ahead_off(trainer):
+    """trainer.batches() with the background thread replaced by the plain loop."""
+    train_module = sys.modules["dcvsmnet.train"]  # `dcvsmnet.train` the attribute is the function
+    original = train_module._one_ahead
+    train_module._one_ahead = lambda make, items, device: map(make, items)
+    try:
+        return list(trainer.batches())[:1]
+    finally:
+        train_module._one_ahead = original
