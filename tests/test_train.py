@@ -72,6 +72,8 @@ def test_a_killed_run_resumes_to_the_same_losses(tmp_path, monkeypatch):
     assert (whole / "curves.png").is_file() and (whole / "best.pt").is_file()
 
 
+# The stubbed step never calls optimizer.step(), which torch's scheduler warns about.
+@pytest.mark.filterwarnings("ignore:Detected call of `lr_scheduler.step\\(\\)` before `optimizer.step\\(\\)`")
 def test_learning_rate_follows_the_schedule(tmp_path, monkeypatch):
     # The real loop with the network step replaced: epochs of 2 steps, drops at epochs 1 and 3.
     monkeypatch.setattr(Trainer, "train_step", lambda self, batch: self.optimizer.param_groups[0]["lr"])
