@@ -3,7 +3,10 @@
 #include <ATen/Parallel.h>
 #include <torch/library.h>
 
+#include <algorithm>
+
 #include "../epilogue.h"
+#include "cpu_utils.h"
 
 namespace dcvsm_ext {
 namespace {
@@ -14,31 +17,55 @@ inline T activation(T v, T slope) {
   return v > T(0) || v != v ? v : (slope == T(0) ? T(0) : v * slope);
 }
 
+// One row of `len` elements that vectorises: a channels-last pixel (its C channels, bias[j]) or a plane of
+// a contiguous tensor (one channel, bias[0]).
+template <typename scalar_t, bool kChannelsInRow, bool kResidual, bool kAct>
+DCVSM_SIMD_CLONES void epilogue_row(const scalar_t* __restrict__ x, const scalar_t* __restrict__ residual,
+                                    const scalar_t* __restrict__ bias, scalar_t* __restrict__ out, int64_t len,
+                                    scalar_t slope) {
+  for (int64_t j = 0; j < len; ++j) {
+    scalar_t v = x[j] + bias[kChannelsInRow ? j : 0];
+    if (kResidual) v = v + residual[j];
+    out[j] = kAct ? activation(v, slope) : v;
+  }
+}
+
+template <typename scalar_t, bool kChannelsInRow, bool kResidual, bool kAct>
+void epilogue_rows(const EpilogueArgs& a, scalar_t slope) {
+  const scalar_t* x = a.x.const_data_ptr<scalar_t>();
+  const scalar_t* bias = a.bias.const_data_ptr<scalar_t>();
+  const scalar_t* residual = kResidual ? a.residual.const_data_ptr<scalar_t>() : nullptr;
+  scalar_t* out = a.out.mutable_data_ptr<scalar_t>();
+  const int64_t len = kChannelsInRow ? a.channels : a.inner, rows = a.x.numel() / len;
+  at::parallel_for(0, rows, std::max<int64_t>(1, (1 << 14) / len), [&](int64_t begin, int64_t end) {
+    for (int64_t row = begin; row < end; ++row) {
+      const int64_t o = row * len;
+      epilogue_row<scalar_t, kChannelsInRow, kResidual, kAct>(x + o, kResidual ? residual + o : nullptr,
+                                                              kChannelsInRow ? bias : bias + row % a.channels,
+                                                              out + o, len, slope);
+    }
+  });
+}
+
 at::Tensor conv_epilogue(const at::Tensor& x_in, const at::Tensor& bias_in, const c10::optional<at::Tensor>& residual_in,
                          c10::optional<double> negative_slope) {
   auto a = epilogue_args("conv_epilogue", x_in, bias_in, residual_in, negative_slope);
-  const int64_t n = a.x.numel(), C = a.channels, inner = a.inner;
-  if (n == 0) return a.out;
+  if (a.x.numel() == 0) return a.out;
+  // inner == 1: channels-last, rows are pixels; else contiguous, rows are (batch, channel) planes.
+  const bool pixels = a.inner == 1, residual = a.residual.defined(), act = negative_slope.has_value();
   AT_DISPATCH_FLOATING_TYPES(a.x.scalar_type(), "conv_epilogue", [&] {
-    const scalar_t* x = a.x.const_data_ptr<scalar_t>();
-    const scalar_t* bias = a.bias.const_data_ptr<scalar_t>();
-    const scalar_t* residual = a.residual.defined() ? a.residual.const_data_ptr<scalar_t>() : nullptr;
-    scalar_t* out = a.out.mutable_data_ptr<scalar_t>();
-    const bool act = negative_slope.has_value();
     const auto slope = static_cast<scalar_t>(act ? *negative_slope : 0.0);
-    at::parallel_for(0, n, 1 << 14, [&](int64_t begin, int64_t end) {
-      // The channel of element i, stepped along rather than divided out per element.
-      int64_t c = (begin / inner) % C, r = begin % inner;
-      for (int64_t i = begin; i < end; ++i) {
-        scalar_t v = x[i] + bias[c];
-        if (residual) v = v + residual[i];
-        out[i] = act ? activation(v, slope) : v;
-        if (++r == inner) {
-          r = 0;
-          if (++c == C) c = 0;
-        }
-      }
-    });
+    // The eight (layout, residual, activation) cases as template arguments, so each row loop is branch-free.
+    const auto run = [&](auto in_row, auto with_residual, auto with_act) {
+      epilogue_rows<scalar_t, decltype(in_row)::value, decltype(with_residual)::value, decltype(with_act)::value>(a, slope);
+    };
+    using T = std::true_type;
+    using F = std::false_type;
+    if (pixels) {
+      residual ? (act ? run(T{}, T{}, T{}) : run(T{}, T{}, F{})) : (act ? run(T{}, F{}, T{}) : run(T{}, F{}, F{}));
+    } else {
+      residual ? (act ? run(F{}, T{}, T{}) : run(F{}, T{}, F{})) : (act ? run(F{}, F{}, T{}) : run(F{}, F{}, F{}));
+    }
   });
   return a.out;
 }
