@@ -288,3 +288,14 @@ def test_generate_argument_errors(kwargs, message):
 def test_dataset_argument_errors(args, kwargs, message):
     with pytest.raises(ValueError, match=message):
         ProceduralStereo(*args, **kwargs)
+
+
+def test_whole_batch_rendering_changes_nothing(monkeypatch):
+    # On a GPU the whole batch is rendered at once, each sample with the others' layers as padding: the
+    # same pixels as one sample at a time (checked here on the CPU, with the GPU's split).
+    scene = draw_scenes([21, 22, 23], H, W, max_disp=MAX_DISP)
+    one_by_one = render(scene, labels=True)
+    monkeypatch.setattr(procedural, "_render_groups", lambda device, batch, height: ([slice(0, batch)], height))
+    together = render(scene, labels=True)
+    for name in one_by_one:
+        assert torch.equal(one_by_one[name], together[name]), name

@@ -341,35 +341,44 @@ def render(scene: Scene, *, device="cpu", photometric: bool = True, labels: bool
     if device.type == "cuda" and device.index is None:  # one cached bank per card, however it is named
         device = torch.device("cuda", torch.cuda.current_device())
     atlas, n_tiles = _texture_atlas(device)
-    # On the CPU, bands of rows, each with only the layers that reach it, save most of the work; on a
-    # GPU the whole image at once is faster (fewer launches). The pixels are the same either way.
-    band = CPU_BAND if device.type == "cpu" else scene.height
-    samples = []
+    groups, band = _render_groups(device, scene.plane.shape[0], scene.height)
+    parts = []
     with torch.no_grad():
-        for b in range(scene.plane.shape[0]):  # one sample at a time: no work on the batch's padding
-            bands = [_render_rows(scene, b, top, min(top + band, scene.height), atlas, n_tiles)
+        for samples in groups:
+            bands = [_render_rows(scene, samples, top, min(top + band, scene.height), atlas, n_tiles)
                      for top in range(0, scene.height, band)]
-            out = {name: torch.cat([part[name] for part in bands], dim=-2) for name in bands[0]}
-            if photometric and scene.photometric is not None:
-                for view, name in enumerate(("left", "right")):
-                    out[name] = _photometric(out[name][0], scene.photometric[b, view].tolist())[None]
-            samples.append(out)
-        out = {name: torch.cat([sample[name] for sample in samples]) for name in samples[0]}
+            parts.append({name: torch.cat([part[name] for part in bands], dim=-2) for name in bands[0]})
+        out = {name: torch.cat([part[name] for part in parts]) for name in parts[0]}
+        if photometric and scene.photometric is not None:
+            for view, name in enumerate(("left", "right")):
+                out[name] = torch.stack([_photometric(image, scene.photometric[b, view].tolist())
+                                         for b, image in enumerate(out[name])])
     if not labels:
         del out["label"], out["right_label"]
     return out
 
 
-def _render_rows(scene: Scene, b: int, top: int, bottom: int, atlas: torch.Tensor, n_tiles: int) -> dict:
-    """Rows [top, bottom) of both views of sample b (no camera differences) -> the dict of `render` with
-    labels, for one sample."""
-    # The layers whose shape (and antialiased edge) reaches these rows: rows are the same in both views.
-    cy, radius = scene.centre[b, :, 1], scene.radius[b]
-    near = (cy + radius + 1 >= top) & (cy - radius - 1 <= bottom - 1) & (scene.centre[b, :, 0] > -_FAR / 2)
-    layers = near.nonzero()[:, 0]
-    half_planes = scene.half_planes[b:b + 1, layers]
+def _render_groups(device: torch.device, batch: int, height: int) -> tuple[list[slice], int]:
+    """How `render` splits the work: (groups of samples rendered together, rows per band). On the CPU one
+    sample at a time in bands of rows, each with only the layers that reach them, saves most of the work;
+    on a GPU the whole batch at once is faster (few launches, no host syncs per sample; a sample's padding
+    layers cover nothing). The pixels are the same either way."""
+    if device.type == "cpu":
+        return [slice(b, b + 1) for b in range(batch)], CPU_BAND
+    return [slice(0, batch)], height
+
+
+def _render_rows(scene: Scene, samples: slice, top: int, bottom: int, atlas: torch.Tensor, n_tiles: int) -> dict:
+    """Rows [top, bottom) of both views of `samples` (no camera differences) -> the dict of `render` with
+    labels, for those samples."""
+    # The layers whose shape (and antialiased edge) reaches these rows in any of the samples (rows are the
+    # same in both views); in the others such a layer is padding or misses the rows: it covers nothing.
+    cy, radius = scene.centre[samples, :, 1], scene.radius[samples]
+    near = (cy + radius + 1 >= top) & (cy - radius - 1 <= bottom - 1) & (scene.centre[samples, :, 0] > -_FAR / 2)
+    layers = near.any(0).nonzero()[:, 0]
+    half_planes = scene.half_planes[samples][:, layers]
     used = int((half_planes[..., 2] < _OFF / 2).sum(-1).max()) if half_planes.numel() else 0
-    fields = {f.name: getattr(scene, f.name)[b:b + 1, layers].to(atlas.device) for f in dataclasses.fields(scene)
+    fields = {f.name: getattr(scene, f.name)[samples][:, layers].to(atlas.device) for f in dataclasses.fields(scene)
               if f.name not in ("height", "width", "n_superellipse", "photometric", "half_planes")}
     sample = Scene(height=scene.height, width=scene.width, n_superellipse=int((layers < scene.n_superellipse).sum()),
                    half_planes=half_planes[:, :, :used].to(atlas.device), photometric=None, **fields)
