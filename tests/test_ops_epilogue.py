@@ -53,7 +53,8 @@ def test_matches_reference_bit_for_bit(device, case):
 @pytest.mark.parametrize("device", devices())
 @pytest.mark.parametrize("layout", ["contiguous", "channels_last"])
 def test_large_tensors_split_across_threads(device, layout):
-    """Larger than a CPU thread's share (16384 elements), with chunks starting mid-channel-run."""
+    """Large enough to be split over threads (the CPU kernel hands out runs of rows of ~16384 elements:
+    pixels for channels-last, (batch, channel) planes for contiguous)."""
     x, bias, residual = inputs((3, 5, 37, 61), torch.float32, device, 5, layout)
     threads = torch.get_num_threads()
     torch.set_num_threads(3)  # several chunks even on a one-core machine
