@@ -6,8 +6,9 @@ For each precision: `optimize_for_inference(model, dtype=..., cuda_graphs=False)
 a graph replays, launched eagerly so the profiler sees each one), three warm-up calls, then
 torch.profiler over five calls. Writes DIR/profile_<dtype>.txt: the GPU time per forward by
 category (kernel-name patterns below) and the 40 kernels with the most GPU time, and
-DIR/profile.json with the same figures. Also times the graph replay of the same path, so the
-kernel total can be compared with what a user sees.
+DIR/profile.json with the same figures, plus the GPU time of each convolution call by its input
+shapes (which layers are slow in which precision). Also times the graph replay of the same path, so
+the kernel total can be compared with what a user sees.
 """
 
 from __future__ import annotations
@@ -37,6 +38,8 @@ CATEGORIES = [
     ("interpolation", r"interp|bilinear|nearest|grid"),
 ]
 DTYPES = {"fp32": torch.float32, "bf16": torch.bfloat16, "fp16": torch.float16}
+# The innermost ATen ops of a convolution on CUDA: their device time is that of their own kernels.
+CONVOLUTION_OPS = ("aten::cudnn_convolution", "aten::cudnn_convolution_transpose")
 
 
 def _category(name: str) -> str:
@@ -56,7 +59,7 @@ def profile(fast, left, right) -> dict:
         fast(left, right)
     torch.cuda.synchronize()
     activities = [torch.profiler.ProfilerActivity.CPU, torch.profiler.ProfilerActivity.CUDA]
-    with torch.profiler.profile(activities=activities) as prof:
+    with torch.profiler.profile(activities=activities, record_shapes=True) as prof:
         for _ in range(CALLS):
             fast(left, right)
         torch.cuda.synchronize()
@@ -70,7 +73,17 @@ def profile(fast, left, right) -> dict:
         launches[label] = launches.get(label, 0) + count
     return {"kernel_us_per_forward": sum(r[0] for r in rows), "launches_per_forward": sum(r[1] for r in rows),
             "categories_us": categories, "category_launches": launches,
-            "top": [{"us": us, "launches": count, "name": name[:160]} for us, count, name in rows[:40]]}
+            "top": [{"us": us, "launches": count, "name": name[:160]} for us, count, name in rows[:40]],
+            "convolutions": convolution_calls(prof, _device_us)}
+
+
+def convolution_calls(prof, time_us, calls: int = CALLS, most: int = 30) -> list[dict]:
+    """The convolution calls of a profile grouped by op and input shapes, the most expensive first:
+    [{"us": time per forward, "calls": per forward, "op", "shapes": input, weight}]."""
+    rows = [{"us": time_us(e) / calls, "calls": e.count // calls, "op": e.key.replace("aten::cudnn_", ""),
+             "shapes": " ".join(str(list(shape)) for shape in e.input_shapes[:2])}
+            for e in prof.key_averages(group_by_input_shape=True) if e.key in CONVOLUTION_OPS]
+    return sorted(rows, key=lambda r: -r["us"])[:most]
 
 
 def replay_ms(fast, left, right, rounds: int = 30) -> float:
@@ -95,6 +108,8 @@ def report(label: str, result: dict) -> str:
         lines.append(f"| {name} | {us / 1e3:.3f} | {100 * us / total:.1f} % | {result['category_launches'][name]} |")
     lines += ["", "| us per forward | launches | kernel |", "|---:|---:|---|"]
     lines += [f"| {r['us']:.1f} | {r['launches']} | `{r['name']}` |" for r in result["top"]]
+    lines += ["", "| us per forward | calls | convolution | input, weight |", "|---:|---:|---|---|"]
+    lines += [f"| {r['us']:.1f} | {r['calls']} | {r['op']} | {r['shapes']} |" for r in result["convolutions"]]
     return "\n".join(lines) + "\n"
 
 
