@@ -20,6 +20,7 @@ from torch import nn
 import dcvsmnet
 from dcvsmnet import VARIANTS, DCVSMNet
 from dcvsmnet.blocks import Conv3d, ConvBnAct, ResidualBlock
+from dcvsmnet.evaluate import _as_predictor
 from dcvsmnet.fast import (FastDCVSMNet, _ConvEpilogue, _FusedResidualBlock, _OneDNNConvAct, fold_batchnorm,
                            optimize_for_inference)
 
@@ -197,6 +198,8 @@ def test_the_model_passed_in_is_untouched():
 def test_the_fast_network_is_transformed(small_model):
     fast = optimize_for_inference(small_model)
     net = fast.net
+    # `dcvsm eval --fast` and `evaluate` read the variant and the disparity range from it.
+    assert fast.config == small_model.config and _as_predictor(fast)[1] == small_model.config.max_disp
     assert isinstance(fast, FastDCVSMNet) and net.ops.name == "ext" and net.batch_views and net.onednn
     assert not any(isinstance(m, nn.modules.batchnorm._BatchNorm) for m in net.modules())
     assert all(m.bias is not None for m in net.modules() if isinstance(m, nn.modules.conv._ConvNd)

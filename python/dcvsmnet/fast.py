@@ -277,8 +277,9 @@ class FastDCVSMNet(nn.Module):
     forward(left, right): normalised images Tensor[B, 3, H, W] (any floating dtype) on the model's
     device, H and W multiples of 32 -> disparity Tensor[B, H, W], as `DCVSMNet.eval()`: float32
     (float64 when made with dtype=torch.float64).
-    `dcvsmnet.predict` works with it. Attributes: `net` (the transformed DCVSMNet), `dtype` (the
-    convolutions' precision), `cuda_graphs` (may be switched off and on), `max_graphs`.
+    `dcvsmnet.predict` and `dcvsmnet.evaluate` work with it. Attributes: `net` (the transformed
+    DCVSMNet), `config` (its variant), `dtype` (the convolutions' precision), `cuda_graphs` (may be
+    switched off and on), `max_graphs`.
     """
 
     def __init__(self, net: DCVSMNet, dtype: torch.dtype, *, cuda_graphs: bool, channels_last: bool,
@@ -302,6 +303,11 @@ class FastDCVSMNet(nn.Module):
     def _apply(self, fn, *args, **kwargs):
         self._graphs.clear()  # .to() / .cuda() move the weights the graphs read
         return super()._apply(fn, *args, **kwargs)
+
+    @property
+    def config(self):
+        """The network's DCVSMNetConfig, as `DCVSMNet.config` (what `dcvsm eval` and `evaluate` read)."""
+        return self.net.config
 
     @property
     def graph_shapes(self) -> list[tuple[int, ...]]:
