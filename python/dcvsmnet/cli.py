@@ -43,8 +43,8 @@ class UsageError(ValueError):
 
 def build_model(args) -> DCVSMNet:
     """The network the options name: `load_model`, then the fast path (--fast) or float16 (--half)."""
+    dtype = fast_dtype(args)  # option errors before the model is built
     model = load_model(args)
-    dtype = fast_dtype(args)
     if dtype is not None:
         from .fast import optimize_for_inference
 
@@ -69,6 +69,8 @@ def load_model(args) -> DCVSMNet:
     """The float32 network in eval mode on --device: --checkpoint, else the shipped weights, else a
     random one (said on stderr). Sets args.weights to say which."""
     device = parse_device(args.device)
+    if args.half and device.type != "cuda":
+        raise UsageError("--half needs --device cuda")
     # --cost-volumes / --max-disp name the variant: of a random network, or the one the checkpoint must hold.
     config = DCVSMNetConfig(cost_volumes(args), args.max_disp)
     args.weights = args.checkpoint or "the shipped weights (trained on procedural scenes only)"
@@ -84,8 +86,6 @@ def load_model(args) -> DCVSMNet:
               "its disparities are not meaningful", file=sys.stderr)
         torch.manual_seed(0)
         model = DCVSMNet.from_config(config)
-    if args.half and device.type != "cuda":
-        raise UsageError("--half needs --device cuda")
     return model.eval().to(device)
 
 
@@ -312,17 +312,16 @@ def bench(args) -> int:
     generator = torch.Generator().manual_seed(0)
     left, right = (torch.randn(args.batch_size, 3, args.height, args.width, generator=generator)
                    .to(param.device, param.dtype) for _ in range(2))
-    candidates = []
+    candidates = []  # (label, network, its inputs)
     for ops in op_sets:
-        model.ops = ops  # the same weights on another implementation of the six fused ops
-        candidates.append((ops.name, model))
-        model = copy.copy(model)
-    if fast is not None:
-        candidates.append((f"fast {str(dtype).removeprefix('torch.')}", fast))
+        variant = copy.copy(model)  # the same weights on another implementation of the six fused ops
+        variant.ops = ops
+        candidates.append((ops.name, variant, left, right))
+    if fast is not None:  # it takes float32 images whatever its precision
+        candidates.append((f"fast {str(dtype).removeprefix('torch.')}", fast, left.float(), right.float()))
     rows = []
-    for name, candidate in candidates:
-        seconds = _time_forward(candidate, left.float() if name.startswith("fast") else left,
-                                right.float() if name.startswith("fast") else right, repeats, warmup)
+    for name, candidate, candidate_left, candidate_right in candidates:
+        seconds = _time_forward(candidate, candidate_left, candidate_right, repeats, warmup)
         median = statistics.median(seconds)
         rows.append([name, f"{1000 * median:.1f}", f"{1000 * min(seconds):.1f}",
                      f"{args.batch_size / median:.2f}"])
