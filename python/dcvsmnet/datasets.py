@@ -293,9 +293,7 @@ def load_sample(sample: StereoSample) -> dict:
 
 def read_calib(path) -> dict[str, float | str]:
     """Middlebury / ETH3D calib.txt -> {key: value}: numbers as float, camera matrices as text."""
-    text = pathlib.Path(path).read_text(errors="replace") if pathlib.Path(path).is_file() else None
-    if text is None:
-        raise io.UnreadableFileError(f"{path}: no such file")
+    text = io._read_bytes(path).decode(errors="replace")  # the readers' errors for a missing or unreadable file
     values: dict[str, float | str] = {}
     for number, line in enumerate(text.splitlines(), 1):
         if not line.strip():

@@ -7,6 +7,7 @@ its validation curve), stored in float16 and loaded as float32.
 
 from __future__ import annotations
 
+import dataclasses
 import pathlib
 
 from .backend import OpSet
@@ -31,6 +32,6 @@ def load_pretrained(max_disp: int = 192, ops: str | OpSet = "ext", device="cpu")
     shipped = load_checkpoint(WEIGHTS, ops=ops)
     if max_disp == shipped.config.max_disp:
         return shipped.to(device)
-    model = DCVSMNet(shipped.config.cost_volumes, max_disp, shipped.config.coupling_scales, ops=ops)
+    model = DCVSMNet.from_config(dataclasses.replace(shipped.config, max_disp=max_disp), ops=ops)
     model.load_state_dict(shipped.state_dict())
     return model.eval().to(device)
