@@ -38,7 +38,7 @@ from .datasets import kitti_layout, list_samples, load_sample
 from .inference import normalize, parse_device, predict
 from .losses import disparity_loss
 from .metrics import bad_pixel_rate, d1_error, end_point_error, valid_mask
-from .model import INPUT_STRIDE, DCVSMNet
+from .model import INPUT_STRIDE, DCVSMNet, check_size
 from .procedural import generate
 
 STATE_FILE = "train_state.pt"  # everything needed to resume
@@ -108,9 +108,7 @@ class TrainConfig:
         if self.dataset in FILE_DATASETS and not self.roots:
             raise ValueError(f"dataset {self.dataset!r} needs a root folder (--root)")
         for name in ("batch_size", "epoch_size", "val_size", "val_every", "checkpoint_every", "log_every"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or value <= 0:
-                raise ValueError(f"{name} must be a positive int, got {value!r}")
+            check_size(name, getattr(self, name))
         for name in ("crop", "val_crop"):
             size = getattr(self, name)
             if size is not None and (len(size) != 2 or any(s <= 0 or s % INPUT_STRIDE for s in size)):
@@ -126,8 +124,8 @@ class TrainConfig:
             raise ValueError(f"seed must be an int in [0, {MAX_SEED}), got {self.seed!r}")
         if not isinstance(self.holdout_every, int) or self.holdout_every < 0 or self.holdout_every == 1:
             raise ValueError(f"holdout_every must be 0 or an int >= 2, got {self.holdout_every!r}")
-        if self.epochs is not None and (not isinstance(self.epochs, int) or self.epochs < 1):
-            raise ValueError(f"epochs must be a positive int, got {self.epochs!r}")
+        if self.epochs is not None:
+            check_size("epochs", self.epochs)
         if self.lr is not None and not self.lr > 0:
             raise ValueError(f"lr must be positive, got {self.lr!r}")
         if self.lr_gamma is not None and not 0 < self.lr_gamma <= 1:
@@ -216,7 +214,9 @@ class FileTrainingSet(torch.utils.data.Dataset):
     """Training samples read from files; item (epoch, index) -> augmented crop (deterministic)."""
 
     def __init__(self, samples, crop, seed: int, patch_probability: float) -> None:
-        self.samples, self.crop, self.seed, self.patch_probability = samples, crop, seed, patch_probability
+        # Training reads the views and the disparity only: not the occlusion masks and object maps.
+        self.samples = [dataclasses.replace(s, nonoccluded=None, extra={}) for s in samples]
+        self.crop, self.seed, self.patch_probability = crop, seed, patch_probability
 
     def __len__(self) -> int:
         return len(self.samples)
@@ -490,7 +490,8 @@ class Trainer:
                     self.pending_losses, clock, samples = [], time.perf_counter(), 0
                 if self.step % c.checkpoint_every == 0:
                     self.save_state()
-                out_of_time = self._any_process(time.monotonic() > deadline)
+                # Without a time limit no process can run out of it: no collective per step.
+                out_of_time = c.max_minutes is not None and self._any_process(time.monotonic() > deadline)
                 if (c.max_steps is not None and self.step >= c.max_steps) or out_of_time:
                     self.save_state()
                     return self._finish(stopped=True)
