@@ -34,7 +34,7 @@ def _cases():
 
 
 @pytest.mark.parametrize("device, dtype, case, impl", list(_cases()))
-def test_conv_epilogue(benchmark, device, dtype, case, impl):
+def test_conv_epilogue(benchmark, rounds, device, dtype, case, impl):
     shape, with_residual, slope = CASES[case]
     dtype = getattr(torch, dtype)
     benchmark.group = f"conv_epilogue {case} {str(dtype).replace('torch.', '')} {device}"
@@ -44,7 +44,6 @@ def test_conv_epilogue(benchmark, device, dtype, case, impl):
     bias = torch.randn(shape[1], generator=gen).to(device, dtype)
     residual = torch.randn(shape, generator=gen).to(device, dtype).contiguous(memory_format=layout) if with_residual else None
     fn = IMPLS[impl]
-    rounds = 5 if device == "cpu" else 50
     with torch.no_grad():
         out = benchmark.pedantic(synchronized(lambda: fn(x, bias, residual, slope), device), rounds=rounds,
                                  warmup_rounds=1)

@@ -18,6 +18,8 @@ import time
 import numpy as np
 import torch
 
+from dcvsmnet.io import atomic_output
+
 
 def score(estimate: np.ndarray, gt: np.ndarray) -> dict:
     counted = np.isfinite(gt) & (gt > 0)
@@ -47,10 +49,10 @@ def main() -> None:
     args = parser.parse_args()
     left, right, gt = stereo_motorcycle()
     model = dcvsmnet.load_pretrained()
+    fast = dcvsmnet.optimize_for_inference(model, dtype=torch.bfloat16)  # once: not part of the timing
     methods = {
         "DCVSMNet, shipped weights (fp32)": lambda: dcvsmnet.predict(model, left, right),
-        "DCVSMNet, fast path bf16 (CPU)": lambda: dcvsmnet.predict(
-            dcvsmnet.optimize_for_inference(model, dtype=torch.bfloat16), left, right),
+        "DCVSMNet, fast path bf16 (CPU)": lambda: dcvsmnet.predict(fast, left, right),
         "OpenCV StereoSGBM (3-way)": lambda: sgbm(left, right),
     }
     rows = []
@@ -65,8 +67,8 @@ def main() -> None:
     for r in rows:
         print(f"| {r['method']} | {r['bad-2.0']:.2f} | {r['EPE']:.2f} | {r['bad-1.0']:.2f} | {r['seconds']:.2f} |")
     if args.json:
-        with open(args.json, "w") as f:
-            json.dump(rows, f, indent=1)
+        with atomic_output(args.json) as f:
+            f.write(json.dumps(rows, indent=1).encode())
 
 
 if __name__ == "__main__":

@@ -17,14 +17,13 @@ import argparse
 import json
 import pathlib
 import re
-import statistics
-import time
 
 import torch
 
 from dcvsmnet import DCVSMNet
 from dcvsmnet.fast import optimize_for_inference
 from dcvsmnet.io import atomic_output
+from latency_vs_resolution import median_ms  # beside this file
 
 CALLS = 5
 # First match wins; names are cuDNN / cuBLAS / ATen / our kernels' (csrc/cuda).
@@ -86,19 +85,6 @@ def convolution_calls(prof, time_us, calls: int = CALLS, most: int = 30) -> list
     return sorted(rows, key=lambda r: -r["us"])[:most]
 
 
-def replay_ms(fast, left, right, rounds: int = 30) -> float:
-    for _ in range(3):
-        fast(left, right)
-    times = []
-    for _ in range(rounds):
-        torch.cuda.synchronize()
-        start = time.perf_counter()
-        fast(left, right)
-        torch.cuda.synchronize()
-        times.append((time.perf_counter() - start) * 1e3)
-    return statistics.median(times)
-
-
 def report(label: str, result: dict) -> str:
     lines = [f"# {label}: {result['kernel_us_per_forward'] / 1e3:.2f} ms of GPU kernels per forward, "
              f"{result['launches_per_forward']} launches; graph replay {result['graph_replay_ms']:.2f} ms", "",
@@ -144,7 +130,8 @@ def main() -> None:
     for name in args.dtypes:
         eager = optimize_for_inference(model, dtype=DTYPES[name], cuda_graphs=False)
         result = profile(eager, left, right)
-        result["graph_replay_ms"] = replay_ms(optimize_for_inference(model, dtype=DTYPES[name]), left, right)
+        graphed = optimize_for_inference(model, dtype=DTYPES[name])
+        result["graph_replay_ms"] = median_ms(lambda: graphed(left, right), 30, 3, torch.device("cuda"))
         results[name] = result
         text = report(f"fast {name}, {results['size']}, {results['card']}", result)
         _write(args.out / f"profile_{name}.txt", text)
