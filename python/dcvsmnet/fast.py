@@ -91,6 +91,14 @@ def _fold_into(conv: nn.modules.conv._ConvNd, bn: nn.modules.batchnorm._BatchNor
 
 # ---- CPU: convolution and activation in one oneDNN call -------------------------------------------
 
+def _activation_slope(act: nn.Module | None) -> float | None:
+    """A ConvBnAct's activation as a LeakyReLU slope: None (no activation), 0.0 for ReLU."""
+    if act is None:
+        return None
+    assert isinstance(act, (nn.LeakyReLU, nn.ReLU)), act
+    return act.negative_slope if isinstance(act, nn.LeakyReLU) else 0.0
+
+
 def _has_onednn_fusion() -> bool:
     return torch.backends.mkldnn.is_available() and hasattr(torch.ops.mkldnn, "_convolution_pointwise")
 
@@ -109,13 +117,13 @@ class _OneDNNConvAct(nn.Module):
         super().__init__()
         assert not conv.transposed and conv.padding_mode == "zeros", conv
         self.conv, self.act = conv, act
-        if act is None:
+        slope = _activation_slope(act)
+        if slope is None:
             self.attr, self.scalars = "none", []
-        elif isinstance(act, nn.LeakyReLU):
-            self.attr, self.scalars = "leaky_relu", [act.negative_slope]
-        else:
-            assert isinstance(act, nn.ReLU), act
+        elif isinstance(act, nn.ReLU):
             self.attr, self.scalars = "relu", []
+        else:
+            self.attr, self.scalars = "leaky_relu", [slope]
 
     def forward(self, x: torch.Tensor, residual: torch.Tensor | None = None) -> torch.Tensor:
         c = self.conv
@@ -142,13 +150,6 @@ def _fuse_conv_activations(net: nn.Module) -> None:
 
 
 # ---- elsewhere (CUDA, CPU float64): bias, residual and activation in one pass ----------------------
-
-def _activation_slope(act: nn.Module | None) -> float | None:
-    if act is None:
-        return None
-    assert isinstance(act, (nn.LeakyReLU, nn.ReLU)), act
-    return act.negative_slope if isinstance(act, nn.LeakyReLU) else 0.0
-
 
 class _ConvEpilogue(nn.Module):
     """A convolution with bias (plain or transposed, folded BatchNorm) and its activation, if any: the
