@@ -21,7 +21,9 @@ import dcvsmnet
 from dcvsmnet import VARIANTS, DCVSMNet
 from dcvsmnet.blocks import Conv3d, ConvBnAct, ResidualBlock
 from dcvsmnet.evaluate import _as_predictor
-from dcvsmnet.fast import (FastDCVSMNet, _ConvEpilogue, _FusedResidualBlock, _OneDNNConvAct, fold_batchnorm,
+from dcvsmnet.fast import (FastDCVSMNet, _activation_slope, _ConvEpilogue, _DepthFolded, _fold_depth,
+                           _FusedResidualBlock, _InFloat32, _OneDNNConvAct, _PaddedInput, _PhaseShuffle,
+                           _fuse_conv_epilogues, _pad_input_channels, _phase_conv, fold_batchnorm,
                            optimize_for_inference)
 
 from conftest import devices
@@ -121,10 +123,62 @@ def test_conv_epilogue_module_is_conv_then_act(conv, act):
     conv = copy.deepcopy(conv).double()
     torch.manual_seed(0)
     x = torch.randn(2, 8, *(6, 10, 12)[3 - conv.weight.dim() + 2:], dtype=torch.float64)
-    fused, plain = _ConvEpilogue(conv, act), conv(x)
+    fused, plain = _ConvEpilogue(conv, _activation_slope(act)), conv(x)
     assert torch.equal(fused(x), plain if act is None else act(plain))
     residual = torch.randn(plain.shape, dtype=torch.float64)
     assert torch.equal(fused(x, residual=residual), (plain + residual) if act is None else act(plain + residual))
+
+
+@pytest.mark.parametrize("bias", [False, True])
+@pytest.mark.parametrize("conv_cls, size", [(nn.ConvTranspose2d, (5, 7)), (nn.ConvTranspose3d, (3, 5, 4))])
+def test_phase_convolution_is_the_transposed_one(conv_cls, size, bias):
+    """A stride-2, kernel-4, padding-1 transposed convolution as a plain 3-tap one with 2^k phases
+    per output channel, then their interleave: the same numbers (float64), in the input's layout."""
+    torch.manual_seed(0)
+    conv = conv_cls(5, 3, 4, 2, 1, bias=bias).double()
+    x = torch.randn(2, 5, *size, dtype=torch.float64)
+    plain = _phase_conv(conv)
+    assert plain.out_channels == 3 * 2 ** len(size) and plain.kernel_size == (3,) * len(size)
+    expected = conv(x)
+    layout = torch.channels_last if len(size) == 2 else torch.channels_last_3d
+    phases = plain(x).contiguous(memory_format=layout)
+    for y in (phases, phases.contiguous()):
+        out = _PhaseShuffle()(y)
+        assert out.shape == expected.shape and out.is_contiguous(memory_format=layout) == (y is phases)
+        torch.testing.assert_close(out, expected, rtol=0, atol=1e-12)
+
+
+def test_padded_input_channels_change_nothing():
+    """The stems' input channels padded with zeros (what the CUDA bf16/fp16 path does): in float64 the
+    network's disparity is the same, and only the 20- and 1-channel stems are padded (to 24 and 8)."""
+    model = _model(seed=7).double()
+    left, right = (t.double() for t in _images(1, 64, 128, seed=8))
+    padded = fold_batchnorm(copy.deepcopy(model))
+    _pad_input_channels(padded)
+    wrappers = [m for m in padded.modules() if isinstance(m, _PaddedInput)]
+    assert sorted((m.module.conv.in_channels, m.channels) for m in wrappers) == [(8, 8), (24, 24)]
+    original = {24: 20, 8: 1}
+    assert all(not m.module.conv.weight[:, original[m.channels]:].any() for m in wrappers)
+    torch.testing.assert_close(_eager(padded, left, right), _eager(model, left, right), rtol=0, atol=1e-9)
+
+
+def test_depth_one_convolutions_run_as_2d_ones():
+    """The 1 x kh x kw 3-D convolutions as 2-D ones over the depth-folded view (what the CUDA path
+    does): in float64 the network's disparity is the same; a channels-last input stays a view."""
+    model = _model(seed=9).double()
+    left, right = (t.double() for t in _images(1, 64, 128, seed=10))
+    folded = fold_batchnorm(copy.deepcopy(model))
+    _fuse_conv_epilogues(folded)
+    _fold_depth(folded)
+    depth_one = [m for m in model.modules() if isinstance(m, ConvBnAct) and m.conv.weight.dim() == 5
+                 and m.conv.kernel_size[0] == 1]  # the 1x5x5 aggregations, the couplings' 1x3x3, the 1x1x1 merges
+    assert len(depth_one) > 5 and sum(isinstance(m, _DepthFolded) for m in folded.modules()) == len(depth_one)
+    torch.testing.assert_close(_eager(folded, left, right), _eager(model, left, right), rtol=0, atol=1e-9)
+    module = next(m for m in folded.modules() if isinstance(m, _DepthFolded))
+    x = torch.randn(2, module.folded.conv.in_channels, 3, 6, 7, dtype=torch.float64)
+    y = module(x.contiguous(memory_format=torch.channels_last_3d))
+    assert y.is_contiguous(memory_format=torch.channels_last_3d)
+    torch.testing.assert_close(y, module(x), rtol=0, atol=1e-12)
 
 
 # ---- the fast network against the eager one --------------------------------------------------------
@@ -205,9 +259,12 @@ def test_the_fast_network_is_transformed(small_model):
     assert all(m.bias is not None for m in net.modules() if isinstance(m, nn.modules.conv._ConvNd)
                and m not in _bare_convs(net))
     assert all(m.inplace for m in net.modules() if isinstance(m, (nn.LeakyReLU, nn.ReLU)))
-    # CPU: every plain convolution with its activation is one oneDNN call; transposed ones stay.
+    # Each hourglass's 16 -> 1 transposed convolution is a plain one whose phases are interleaved.
+    assert sum(isinstance(m, _PhaseShuffle) for m in net.modules()) == len(net.branches)
+    # CPU: every plain convolution with its activation is one oneDNN call; the other transposed ones stay.
     plain = [m for m in small_model.modules() if isinstance(m, ConvBnAct) and not m.conv.transposed]
-    assert len(plain) > 90 and sum(isinstance(m, _OneDNNConvAct) for m in net.modules()) == len(plain)
+    assert len(plain) > 90
+    assert sum(isinstance(m, _OneDNNConvAct) for m in net.modules()) == len(plain) + len(net.branches)
     # Every residual sum is inside its block's second convolution.
     blocks = sum(isinstance(m, ResidualBlock) for m in small_model.modules())
     assert blocks == 25 and sum(isinstance(m, _FusedResidualBlock) for m in net.modules()) == blocks
@@ -224,7 +281,7 @@ def _bare_convs(net: DCVSMNet) -> set:
     """The convolutions that have no BatchNorm in the network: they keep bias=None (or their own bias)."""
     bare = {net.features.compress[1], net.context.up_1}
     for branch in net.branches:
-        bare.add(branch.hourglass.up[2].conv)
+        bare.add(branch.hourglass.up[2][0].conv)  # the phase convolution of the 16 -> 1 transposed one
         for c in branch.hourglass.coupling:
             bare.update((c.lower[1], c.fuse[2]))
     return bare
@@ -346,6 +403,12 @@ def test_cuda_low_precision_and_predict(device, dtype):
     left, right = (t.to(device) for t in _images(1, 64, 128, seed=25))
     truth = _eager(copy.deepcopy(model).double(), left.double(), right.double())
     fast = optimize_for_inference(model, dtype=dtype)
+    # The stems run padded to 8 and 24 input channels, only the 1 -> 1 cost aggregation in float32
+    # (as a 2-D convolution, like every 1 x kh x kw one).
+    assert sorted(m.channels for m in fast.net.modules() if isinstance(m, _PaddedInput)) == [8, 24]
+    assert [type(m.module) for m in fast.net.modules() if isinstance(m, _InFloat32)] == [_DepthFolded]
+    assert not any(isinstance(m, _ConvEpilogue) and m.conv.weight.dim() == 5 and m.conv.kernel_size[0] == 1
+                   for m in fast.net.modules())
     out = fast(left, right)
     assert out.dtype == torch.float32 and fast.graph_shapes == [(1, 3, 64, 128)]
     error = (out.double() - truth).abs()

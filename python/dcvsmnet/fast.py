@@ -31,7 +31,7 @@ from torch import nn
 import dcvsm_ext
 
 from .backend import get_ops
-from .blocks import ConvBnAct, ResidualBlock
+from .blocks import Conv3d, ConvBnAct, ResidualBlock
 from .model import INPUT_STRIDE, DCVSMNet, _check_images, check_size
 
 DTYPES = (torch.float32, torch.float64, torch.bfloat16, torch.float16)
@@ -87,6 +87,84 @@ def _fold_into(conv: nn.modules.conv._ConvNd, bn: nn.modules.batchnorm._BatchNor
     bias = shift if conv.bias is None else conv.bias.to(**f64) * scale + shift
     conv.weight = nn.Parameter(folded.to(conv.weight.dtype), requires_grad=False)
     conv.bias = nn.Parameter(bias.to(conv.weight.dtype), requires_grad=False)
+
+
+# ---- transposed 3-D convolutions with few output channels as plain convolutions ------------------
+
+# One dimension of a transposed convolution with kernel 4, stride 2, padding 1: output 2m + a (phase a)
+# is x[m-1] w[3] + x[m] w[1] for a = 0 and x[m] w[2] + x[m+1] w[0] for a = 1, i.e. a plain 3-tap
+# correlation (padding 1) of x with v_a[t] = w[3 + a - 2t] (0 where that is outside 0..3).
+# _PHASE_TAPS[a, t, k] = 1 where k = 3 + a - 2t.
+_PHASE_TAPS = torch.zeros(2, 3, 4, dtype=torch.float64)
+for _a in range(2):
+    for _t in range(3):
+        if 0 <= 3 + _a - 2 * _t <= 3:
+            _PHASE_TAPS[_a, _t, 3 + _a - 2 * _t] = 1
+
+
+def _is_phase_decomposable(conv: nn.Module | None) -> bool:
+    """A transposed convolution that `_phase_conv` can rewrite (the hourglasses' upsampling shape)."""
+    if not isinstance(conv, nn.modules.conv._ConvTransposeNd):
+        return False
+    k = conv.weight.dim() - 2
+    return (conv.kernel_size == (4,) * k and conv.stride == (2,) * k and conv.padding == (1,) * k
+            and conv.output_padding == (0,) * k and conv.dilation == (1,) * k and conv.groups == 1
+            and conv.padding_mode == "zeros")
+
+
+@torch.no_grad()
+def _phase_conv(conv: nn.modules.conv._ConvTransposeNd) -> nn.modules.conv._ConvNd:
+    """The plain convolution (kernel 3, padding 1) with C_out * 2^k output channels, channel
+    c * 2^k + phase, whose phases `_PhaseShuffle` interleaves into `conv`'s output (k spatial dims)."""
+    weight = conv.weight.to(torch.float64)  # [C_in, C_out, 4, ...]
+    c_in, c_out, k = weight.shape[0], weight.shape[1], weight.dim() - 2
+    spatial = "xyz"[:k]
+    phases, taps = "abc"[:k], "tuv"[:k]
+    # W'[o, a.., i, t..] = w[i, o, k..] * prod_d TAPS[a_d, t_d, k_d]
+    terms = [f"io{spatial}"] + [f"{phases[d]}{taps[d]}{spatial[d]}" for d in range(k)]
+    folded = torch.einsum(",".join(terms) + f"->o{phases}i{taps}", weight, *[_PHASE_TAPS] * k)
+    plain = {2: nn.Conv2d, 3: Conv3d}[k](c_in, c_out * 2 ** k, 3, padding=1, bias=conv.bias is not None,
+                                          device=conv.weight.device, dtype=conv.weight.dtype)
+    plain.weight.copy_(folded.reshape(plain.weight.shape))
+    if conv.bias is not None:
+        plain.bias.copy_(conv.bias.repeat_interleave(2 ** k))
+    return plain
+
+
+class _PhaseShuffle(nn.Module):
+    """Interleaves the phases of a `_phase_conv` output, in the input's memory format:
+    Tensor[B, C * 2^k, S_1.., S_k] (channel c * 2^k + phase) -> Tensor[B, C, 2 S_1.., 2 S_k]."""
+
+    def forward(self, y: torch.Tensor) -> torch.Tensor:
+        k = y.dim() - 2
+        b, c, size = y.shape[0], y.shape[1] >> k, y.shape[2:]
+        layout = {2: torch.channels_last, 3: torch.channels_last_3d}[k]
+        layout = layout if y.is_contiguous(memory_format=layout) and not y.is_contiguous() else torch.contiguous_format
+        out = torch.empty((b, c, *(2 * s for s in size)), dtype=y.dtype, device=y.device, memory_format=layout)
+        # out[b, c, 2 m_1 + a_1, ...] = y[b, c * 2^k + (a_1, ..), m_1, ...]: one strided copy
+        interleaved = out.view(b, c, *(n for s in size for n in (s, 2)))
+        order = [0, 1, *(j for d in range(k) for j in (2 + k + d, 2 + d))]
+        interleaved.copy_(y.view(b, c, *(2,) * k, *size).permute(order))
+        return out
+
+
+def _rewrite_transposed_convolutions(net: nn.Module) -> None:
+    """In place: every folded 3-D ConvBnAct whose transposed convolution has an output channel count
+    that is not a multiple of 8 (each hourglass's last 16 -> 1 upsampling) becomes the equivalent
+    plain convolution (`_phase_conv`, same activation: it commutes with the interleave) followed by
+    `_PhaseShuffle`. cuDNN runs that transposed convolution in slow generic kernels (0.24 ms a call at
+    384x1248 on an H200 in float32, and none on tensor cores in bf16), while the plain one has
+    8 output channels; the later passes fuse it like any other convolution."""
+    for parent in list(net.modules()):
+        for name, child in list(parent.named_children()):
+            conv = child._modules.get("conv") if isinstance(child, ConvBnAct) else None
+            if (_is_phase_decomposable(conv) and "bn" not in child._modules and conv.weight.dim() == 5
+                    and conv.out_channels % 8):
+                plain = ConvBnAct(conv.in_channels, conv.out_channels * 8, 3, dims=3, bn=False, act=None)
+                plain.conv = _phase_conv(conv)
+                if "act" in child._modules:
+                    plain.act = child.act
+                setattr(parent, name, nn.Sequential(plain, _PhaseShuffle()))
 
 
 # ---- CPU: convolution and activation in one oneDNN call -------------------------------------------
@@ -161,10 +239,10 @@ class _ConvEpilogue(nn.Module):
     x: Tensor[B, C_in, (D,) H, W] (, residual shaped like the output) -> Tensor[B, C_out, (D',) H', W']
     """
 
-    def __init__(self, conv: nn.modules.conv._ConvNd, act: nn.Module | None) -> None:
+    def __init__(self, conv: nn.modules.conv._ConvNd, negative_slope: float | None) -> None:
         super().__init__()
         assert conv.bias is not None and conv.padding_mode == "zeros", conv
-        self.conv, self.negative_slope = conv, _activation_slope(act)
+        self.conv, self.negative_slope = conv, negative_slope  # None: no activation; 0.0: ReLU
 
     def forward(self, x: torch.Tensor, residual: torch.Tensor | None = None) -> torch.Tensor:
         c = self.conv
@@ -178,13 +256,50 @@ class _ConvEpilogue(nn.Module):
         return dcvsm_ext.conv_epilogue(y, c.bias.to(y.dtype), residual, self.negative_slope)
 
 
+class _DepthFolded(nn.Module):
+    """A 3-D convolution with a 1 x kh x kw kernel (no reach along the disparity axis), as a
+    `_ConvEpilogue`, run as the 2-D convolution it is on the view [B * D, C, H, W] of its channels-last
+    input (another layout is copied to it): cuDNN's 2-D kernels for few channels are more varied than
+    its 3-D ones (the 8 -> 8 1x5x5 aggregation took 0.3 ms a call at 384x1248 in bf16 on an H200, for
+    about 45 MB of traffic).
+
+    x: Tensor[B, C_in, D, H, W] -> Tensor[B, C_out, D, H', W'] (channels-last for channels-last x)
+    """
+
+    def __init__(self, module: _ConvEpilogue) -> None:
+        super().__init__()
+        c = module.conv
+        plain = nn.Conv2d(c.in_channels, c.out_channels, c.kernel_size[1:], c.stride[1:], c.padding[1:],
+                          c.dilation[1:], c.groups, device=c.weight.device, dtype=c.weight.dtype)
+        with torch.no_grad():
+            plain.weight.copy_(c.weight[:, :, 0])
+            plain.bias.copy_(c.bias)
+        self.folded = _ConvEpilogue(plain.requires_grad_(False), module.negative_slope)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        b, c, d, h, w = x.shape
+        y = self.folded(x.permute(0, 2, 1, 3, 4).reshape(b * d, c, h, w))  # a view if x is channels-last
+        return y.view(b, d, *y.shape[1:]).permute(0, 2, 1, 3, 4)
+
+
+def _fold_depth(net: nn.Module) -> None:
+    """In place: every `_ConvEpilogue` 3-D convolution with kernel depth 1 (stride 1, no depth padding)
+    becomes a `_DepthFolded`, also inside other wrappers."""
+    for parent in list(net.modules()):
+        for name, child in list(parent.named_children()):
+            c = getattr(child, "conv", None)
+            if (isinstance(child, _ConvEpilogue) and not c.transposed and c.weight.dim() == 5
+                    and c.kernel_size[0] == 1 and c.stride[0] == 1 and c.padding[0] == 0):
+                setattr(parent, name, _DepthFolded(child))
+
+
 def _fuse_conv_epilogues(net: nn.Module) -> None:
     """In place: every convolution with a bias (folded ConvBnAct, with its activation; or bare) becomes
     a `_ConvEpilogue`."""
     for parent in list(net.modules()):
         for name, child in list(parent.named_children()):
             if isinstance(child, ConvBnAct) and "bn" not in child._modules and child.conv.bias is not None:
-                setattr(parent, name, _ConvEpilogue(child.conv, child._modules.get("act")))
+                setattr(parent, name, _ConvEpilogue(child.conv, _activation_slope(child._modules.get("act"))))
             elif isinstance(child, nn.modules.conv._ConvNd) and child.bias is not None:
                 setattr(parent, name, _ConvEpilogue(child, None))
 
@@ -198,6 +313,8 @@ class _InFloat32(nn.Module):
     no tensor-core kernel in cuDNN and fall to slow generic ones (the 16 -> 1 transposed convolution
     of each hourglass and the 1- and 20-channel stems: 1.7 ms of a bf16 forward at 384x1248 on an
     H200, against about 0.7 ms for the same layers in float32 with TF32; benchmarks/profile_fast.py).
+    `_rewrite_transposed_convolutions` and `_pad_input_channels` run first and remove the transposed
+    ones and the stems from that list: what is left is the 1 -> 1 cost aggregation.
     """
 
     def __init__(self, module: nn.Module) -> None:
@@ -221,6 +338,43 @@ def _keep_in_float32(net: nn.Module) -> list[_InFloat32]:
                 wrapped.append(_InFloat32(child))
                 setattr(parent, name, wrapped[-1])
     return wrapped
+
+
+class _PaddedInput(nn.Module):
+    """`module` (a convolution, fused or not) given its input with zero channels appended up to
+    `channels`; its weight was padded with zero input channels to match. Under bfloat16/float16 a
+    3-D convolution with 1 or 20 input channels has no tensor-core kernel in cuDNN; with 8 or 24 it has."""
+
+    def __init__(self, module: nn.Module, channels: int) -> None:
+        super().__init__()
+        self.module, self.channels = module, channels
+
+    def forward(self, x: torch.Tensor, *args, **kwargs) -> torch.Tensor:
+        c, layout = x.shape[1], torch.channels_last_3d
+        layout = layout if x.is_contiguous(memory_format=layout) else torch.contiguous_format
+        padded = torch.empty((x.shape[0], self.channels, *x.shape[2:]), dtype=x.dtype, device=x.device,
+                             memory_format=layout)
+        padded[:, :c].copy_(x)
+        padded[:, c:].zero_()
+        return self.module(padded, *args, **kwargs)
+
+
+@torch.no_grad()
+def _pad_input_channels(net: nn.Module) -> None:
+    """In place: every 3-D convolution module (folded, fused or bare ConvBnAct) with an input channel
+    count that is not a multiple of 8 and an output channel count that is becomes a `_PaddedInput`
+    (the branches' stems: 20 -> 8 and 1 -> 8)."""
+    for parent in list(net.modules()):
+        for name, child in list(parent.named_children()):
+            conv = getattr(child, "conv", None)
+            if (isinstance(child, (_ConvEpilogue, ConvBnAct)) and isinstance(conv, nn.modules.conv._ConvNd)
+                    and not conv.transposed and conv.weight.dim() == 5 and conv.groups == 1
+                    and conv.in_channels % 8 and not conv.out_channels % 8):
+                channels = -(-conv.in_channels // 8) * 8
+                weight = conv.weight.new_zeros(conv.out_channels, channels, *conv.weight.shape[2:])
+                weight[:, :conv.in_channels] = conv.weight
+                conv.weight, conv.in_channels = nn.Parameter(weight, requires_grad=False), channels
+                setattr(parent, name, _PaddedInput(child, channels))
 
 
 # ---- both: the residual sums inside the convolutions ----------------------------------------------
@@ -437,18 +591,23 @@ def optimize_for_inference(model: DCVSMNet, *, dtype: torch.dtype = torch.float3
     net.ops = get_ops("ext")
     fold_batchnorm(net)  # in the model's own precision, before any cast (the fold is computed in float64)
     net.batch_views = True
+    _rewrite_transposed_convolutions(net)
     net.use_onednn(device.type == "cpu" and dtype == torch.float32)  # oneDNN takes bfloat16 by itself
     if device.type == "cpu" and dtype in (torch.float32, torch.bfloat16) and _has_onednn_fusion():
         _fuse_conv_activations(net)
     elif device.type == "cuda" or dtype in (torch.float32, torch.float64):  # the CPU epilogue: float32/64
         _fuse_conv_epilogues(net)
     _fuse_residual_sums(net)
+    if device.type == "cuda" and dtype in _LOW_PRECISION:
+        _pad_input_channels(net)
     in_float32 = _keep_in_float32(net) if device.type == "cuda" and dtype in _LOW_PRECISION else []
     float32_weights = [[p.data.float() for p in m.parameters()] for m in in_float32]
     net.to(dtype)  # bfloat16/float16 weights too: autocast then casts only activations that enter as float32
     for m, weights in zip(in_float32, float32_weights):
         for p, weight in zip(m.parameters(), weights):
             p.data = weight
+    if device.type == "cuda" and channels_last:
+        _fold_depth(net)  # after the float32 wrapping, which it reaches into
     for m in net.modules():
         if isinstance(m, (nn.LeakyReLU, nn.ReLU)):
             m.inplace = True  # each activation follows a convolution whose output nothing else reads
