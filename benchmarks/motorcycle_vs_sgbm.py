@@ -1,6 +1,10 @@
 """The shipped weights against OpenCV's StereoSGBM on the Middlebury Motorcycle pair that scikit-image ships.
 
-    python benchmarks/motorcycle_vs_sgbm.py [--json OUT.json]
+    python benchmarks/motorcycle_vs_sgbm.py [--json OUT.json] [--device cuda] [--pair PAIR.npz]
+
+--pair reads the pair from an .npz with arrays left, right (uint8 [H, W, 3]) and gt (float [H, W]),
+for a machine without scikit-image's data (a GPU box without internet), written elsewhere with
+`np.savez(PAIR, **dict(zip(("left", "right", "gt"), skimage.data.stereo_motorcycle())))`.
 
 The rule: every pixel with a finite ground truth > 0 counts, and a missing or invalid estimate
 (SGBM's "no match") counts as wrong: its disparity is taken as 0, so its error is the ground truth.
@@ -39,22 +43,48 @@ def sgbm(left: np.ndarray, right: np.ndarray) -> np.ndarray:
     return np.where(disparity < 0, np.nan, disparity)  # below minDisparity: no match
 
 
-def main() -> None:
-    from skimage.data import stereo_motorcycle
+def _read_pair(path: str | None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    if path is None:
+        from skimage.data import stereo_motorcycle
 
+        return stereo_motorcycle()
+    try:
+        with np.load(path) as data:
+            return data["left"], data["right"], data["gt"]
+    except (OSError, KeyError, ValueError) as error:
+        raise SystemExit(f"--pair {path}: not an .npz with arrays left, right and gt ({error})") from None
+
+
+def main() -> None:
     import dcvsmnet
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--json", help="also write the rows here")
+    parser.add_argument("--device", default="cpu", help="where the networks run (default: cpu); SGBM runs on the CPU")
+    parser.add_argument("--pair", help="read the pair from this .npz instead of scikit-image's data")
     args = parser.parse_args()
-    left, right, gt = stereo_motorcycle()
-    model = dcvsmnet.load_pretrained()
-    fast = dcvsmnet.optimize_for_inference(model, dtype=torch.bfloat16)  # once: not part of the timing
+    try:
+        device = torch.device(args.device)
+    except RuntimeError as error:
+        parser.error(f"--device: {error}")
+    if device.type == "cuda" and not torch.cuda.is_available():
+        parser.error("--device cuda: no CUDA device")
+    left, right, gt = _read_pair(args.pair)
+    model = dcvsmnet.load_pretrained(device=device)
+    # Built once, outside the timing.
+    fast = {name: dcvsmnet.optimize_for_inference(model, dtype=dtype)
+            for name, dtype in (("fp32", torch.float32), ("bf16", torch.bfloat16))}
+    where = "CPU" if device.type == "cpu" else torch.cuda.get_device_name(device)
     methods = {
         "DCVSMNet, shipped weights (fp32)": lambda: dcvsmnet.predict(model, left, right),
-        "DCVSMNet, fast path bf16 (CPU)": lambda: dcvsmnet.predict(fast, left, right),
-        "OpenCV StereoSGBM (3-way)": lambda: sgbm(left, right),
+        f"DCVSMNet, fast path fp32 ({where})": lambda: dcvsmnet.predict(fast["fp32"], left, right),
+        f"DCVSMNet, fast path bf16 ({where})": lambda: dcvsmnet.predict(fast["bf16"], left, right),
     }
+    try:
+        import cv2  # noqa: F401  (a GPU box may lack OpenCV: the networks' rows still come)
+        methods["OpenCV StereoSGBM (3-way, CPU)"] = lambda: sgbm(left, right)
+    except ImportError:
+        print("OpenCV is not installed: no SGBM row")
     rows = []
     for name, run in methods.items():
         run()  # warm-up (oneDNN primitive creation and the like)
@@ -62,8 +92,8 @@ def main() -> None:
         estimate = run()
         rows.append({"method": name, **score(estimate, gt), "seconds": time.perf_counter() - start})
     print(f"Middlebury Motorcycle (scikit-image), {left.shape[1]}x{left.shape[0]}, {rows[0]['pixels']} pixels "
-          f"with ground truth; {torch.get_num_threads()} CPU threads")
-    print("| method | bad-2.0 (%) | EPE (px) | bad-1.0 (%) | CPU time (s) |\n|---|---:|---:|---:|---:|")
+          f"with ground truth; networks on {where}; {torch.get_num_threads()} CPU threads")
+    print("| method | bad-2.0 (%) | EPE (px) | bad-1.0 (%) | time (s) |\n|---|---:|---:|---:|---:|")
     for r in rows:
         print(f"| {r['method']} | {r['bad-2.0']:.2f} | {r['EPE']:.2f} | {r['bad-1.0']:.2f} | {r['seconds']:.2f} |")
     if args.json:
