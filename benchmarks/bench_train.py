@@ -2,9 +2,10 @@
 
     pytest benchmarks/bench_train.py --benchmark-columns=min,median,max
 
-Two cases per precision: `data=fixed` times the optimiser step alone on one generated batch;
-`data=procedural` includes rendering each batch with the procedural generator on the GPU (what
-`dcvsm train --dataset procedural` does). steps/s and samples/s land in extra_info.
+Two cases per precision and layout: `data=fixed` times the optimiser step alone on one generated
+batch; `data=procedural` includes rendering each batch with the procedural generator on the GPU (what
+`dcvsm train --dataset procedural` does). Layouts: PyTorch's default (`nchw`) and `channels_last`
+(`--channels-last`). steps/s and samples/s land in extra_info.
 """
 
 from __future__ import annotations
@@ -19,15 +20,17 @@ BATCH, CROP = 8, (256, 512)
 
 
 @pytest.mark.parametrize("data", ["fixed", "procedural"])
+@pytest.mark.parametrize("layout", ["nchw", "channels_last"])
 @pytest.mark.parametrize("precision", ["fp32", "bf16"])
-def test_train_step_256x512_batch8(benchmark, tmp_path, precision, data):
+def test_train_step_256x512_batch8(benchmark, tmp_path, precision, layout, data):
     import dcvsm_ext
 
     if not (torch.cuda.is_available() and dcvsm_ext.has_cuda()):
         pytest.skip("needs a GPU and the CUDA kernels")
     benchmark.group = f"DCVSMNet training step batch {BATCH} {CROP[0]}x{CROP[1]} cuda"
     trainer = Trainer(TrainConfig("procedural", str(tmp_path), batch_size=BATCH, crop=CROP,
-                                  bf16=precision == "bf16", device="cuda", epoch_size=10**6))
+                                  bf16=precision == "bf16", channels_last=layout == "channels_last",
+                                  device="cuda", epoch_size=10**6))
     stream = trainer.batches()
     fixed = next(stream)
     for _ in range(3):  # warm-up: cuDNN autotuning, allocator
@@ -38,7 +41,7 @@ def test_train_step_256x512_batch8(benchmark, tmp_path, precision, data):
 
     loss = benchmark.pedantic(synchronized(step, "cuda"), rounds=20, warmup_rounds=2, iterations=1)
     median = benchmark.stats.stats.median
-    benchmark.extra_info.update(precision=precision, data=data, steps_per_s=1 / median,
+    benchmark.extra_info.update(precision=precision, layout=layout, data=data, steps_per_s=1 / median,
                                 samples_per_s=BATCH / median, card=torch.cuda.get_device_name(),
                                 peak_memory_gib=torch.cuda.max_memory_allocated() / 2**30)
     assert torch.isfinite(torch.tensor(loss))

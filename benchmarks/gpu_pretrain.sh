@@ -39,7 +39,7 @@ fi
 
 if [ -z "${RESUME:-}" ]; then
   SECONDS=0
-  timeout 150 "$PY" -m pytest -q -p no:cacheprovider benchmarks/bench_train.py benchmarks/bench_procedural.py -k "cuda or train" \
+  timeout 240 "$PY" -m pytest -q -p no:cacheprovider benchmarks/bench_train.py benchmarks/bench_procedural.py -k "cuda or train" \
     --benchmark-json="$OUT/bench_train.json" >"$OUT/bench_train.log" 2>&1
   tail -3 "$OUT/bench_train.log"
   echo "benchmarks in ${SECONDS}s"
@@ -47,17 +47,22 @@ if [ -z "${RESUME:-}" ]; then
 import json, sys
 try:
     runs = json.load(open(sys.argv[1]))["benchmarks"]
-    speed = {b["extra_info"]["precision"]: b["extra_info"]["steps_per_s"] for b in runs
-             if b["extra_info"].get("data") == "procedural" and "precision" in b["extra_info"]}
-    speed["fp32"], speed["bf16"]
+    speed = {(b["extra_info"]["precision"], b["extra_info"]["layout"]): b["extra_info"]["steps_per_s"]
+             for b in runs if b["extra_info"].get("data") == "procedural" and "layout" in b["extra_info"]}
+    [speed[p, l] for p in ("fp32", "bf16") for l in ("nchw", "channels_last")]
 except Exception as exc:  # no timings: assume the 5 steps/s of an H100 in fp32
     print(f"no training timings ({exc!r})", file=sys.stderr)
-    speed = {"fp32": 5.0, "bf16": 5.0}
-bf16 = speed["bf16"] >= 1.25 * speed["fp32"]
-steps = int(float(sys.argv[2]) * 60 * speed["bf16" if bf16 else "fp32"])
+    speed = {(p, l): 5.0 for p in ("fp32", "bf16") for l in ("nchw", "channels_last")}
+# channels-last: the same model, taken when 5 % faster; bf16 may cost accuracy: taken when 1.25x faster.
+def layout(precision):
+    return "channels_last" if speed[precision, "channels_last"] >= 1.05 * speed[precision, "nchw"] else "nchw"
+fp32, bf16 = ("fp32", layout("fp32")), ("bf16", layout("bf16"))
+choice = bf16 if speed[bf16] >= 1.25 * speed[fp32] else fp32
+steps = int(float(sys.argv[2]) * 60 * speed[choice])
 epoch_size = max(8, steps * 8 // 60 // 8 * 8)  # 60 epochs of batch-8 steps
-print(("--bf16 " if bf16 else "") + f"--epoch-size {epoch_size}")
-print(f"speed {speed} -> {'bf16' if bf16 else 'fp32'}, {steps} steps planned", file=sys.stderr)
+print(("--bf16 " if choice[0] == "bf16" else "") + ("--channels-last " if choice[1] == "channels_last" else "")
+      + f"--epoch-size {epoch_size}")
+print(f"speed {speed} -> {choice}, {steps} steps planned", file=sys.stderr)
 EOF
   [ -n "${LR:-}" ] && echo "--lr $LR" >>"$RUN/args.txt"  # e.g. a lower start when continuing from INIT
   cp "$RUN/args.txt" "$OUT/args.txt"

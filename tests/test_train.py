@@ -198,6 +198,28 @@ def test_bf16_mixed_precision_steps_train(tmp_path):
 
 
 @pytest.mark.parametrize("device", devices())
+def test_channels_last_trains_the_same_model(tmp_path, device):
+    """--channels-last changes the layout of weights, optimiser state and activations, not the maths:
+    a step on one batch gives the loss and the gradients of the default layout. In float64: in float32
+    the two layouts' rounding flips top-2 choices at near-ties of this random network, which moves
+    gradients by 10-25 % (the losses still agree to 1e-5)."""
+    runs = {}
+    for channels_last in (False, True):
+        trainer = Trainer(TrainConfig("procedural", str(tmp_path / str(channels_last)), device=device,
+                                      channels_last=channels_last, **TINY))
+        trainer.model.double()  # keeps each parameter's layout
+        for p in trainer.model.parameters():
+            layout = {4: torch.channels_last, 5: torch.channels_last_3d}.get(p.dim()) if channels_last else None
+            assert p.is_contiguous(memory_format=layout or torch.contiguous_format), (p.shape, p.stride())
+        batch = {k: v.double() for k, v in next(trainer.batches()).items()}
+        runs[channels_last] = trainer.train_step(batch), [p.grad.cpu() for p in trainer.model.parameters()]
+    (loss, grads), (loss_last, grads_last) = runs[False], runs[True]
+    assert loss_last == pytest.approx(loss, rel=1e-9)
+    for a, b in zip(grads_last, grads):
+        torch.testing.assert_close(a, b, rtol=0, atol=1e-9 * b.abs().max().item() + 1e-15)
+
+
+@pytest.mark.parametrize("device", devices())
 def test_batches_made_ahead_are_the_batches_made_in_line(tmp_path, device):
     """`Trainer.batches` makes the next procedural batch in a background thread (on CUDA on its own
     stream): the batches, consumed with GPU work in between, are those of `_one_ahead`'s in-line twin."""

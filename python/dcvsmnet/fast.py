@@ -32,7 +32,7 @@ import dcvsm_ext
 
 from .backend import get_ops
 from .blocks import Conv3d, ConvBnAct, ResidualBlock
-from .model import INPUT_STRIDE, DCVSMNet, _check_images, check_size
+from .model import INPUT_STRIDE, DCVSMNet, _check_images, check_size, to_channels_last
 
 DTYPES = (torch.float32, torch.float64, torch.bfloat16, torch.float16)
 _LOW_PRECISION = (torch.bfloat16, torch.float16)
@@ -611,10 +611,9 @@ def optimize_for_inference(model: DCVSMNet, *, dtype: torch.dtype = torch.float3
     for m in net.modules():
         if isinstance(m, (nn.LeakyReLU, nn.ReLU)):
             m.inplace = True  # each activation follows a convolution whose output nothing else reads
-    for p in net.parameters():
-        p.requires_grad_(False)
-        if channels_last and p.dim() in (4, 5):
-            p.data = p.data.contiguous(memory_format=torch.channels_last if p.dim() == 4 else torch.channels_last_3d)
+    net.requires_grad_(False)
+    if channels_last:
+        to_channels_last(net)
     fast = FastDCVSMNet(net, dtype, cuda_graphs=cuda_graphs, channels_last=channels_last,
                         max_graphs=max_graphs, compiled=compile)
     if height is not None and device.type == "cuda" and cuda_graphs:

@@ -86,6 +86,15 @@ class DCVSMNet(nn.Module):
         return f"variant={self.config.name!r}, ops={self.ops.name!r}"
 
 
+def to_channels_last(module: nn.Module) -> nn.Module:
+    """In place: every 4-D and 5-D parameter of `module` in channels-last layout (NHWC / NDHWC), which
+    cuDNN and oneDNN run natively; a convolution's output then takes that layout too. Returns `module`."""
+    for p in module.parameters():
+        if p.dim() in (4, 5):
+            p.data = p.data.contiguous(memory_format=torch.channels_last if p.dim() == 4 else torch.channels_last_3d)
+    return module
+
+
 def check_size(name: str, value, multiple: int = 1) -> None:
     """A static input size or count (height, width, batch...): a positive int, a multiple of `multiple`."""
     if isinstance(value, bool) or not isinstance(value, int):

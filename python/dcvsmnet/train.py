@@ -38,7 +38,7 @@ from .datasets import kitti_layout, list_samples, load_sample
 from .inference import normalize, parse_device, predict
 from .losses import disparity_loss
 from .metrics import bad_pixel_rate, d1_error, end_point_error, valid_mask
-from .model import INPUT_STRIDE, DCVSMNet, check_size
+from .model import INPUT_STRIDE, DCVSMNet, check_size, to_channels_last
 from .procedural import generate
 
 STATE_FILE = "train_state.pt"  # everything needed to resume
@@ -66,7 +66,8 @@ FILE_DATASETS = ("sceneflow", "kitti")
 MAX_SEED = 2**20  # training and validation seeds of different runs stay apart (see _training_seed)
 # What a resumed run must share with the one it continues (epochs may grow; the rest is free).
 RUN_DEFINING = ("dataset", "roots", "cost_volumes", "max_disp", "lr", "milestones", "lr_gamma", "batch_size",
-                "crop", "epoch_size", "holdout_every", "bf16", "clip_grad", "seed", "ops", "init")
+                "crop", "epoch_size", "holdout_every", "bf16", "channels_last", "clip_grad", "seed", "ops",
+                "init")
 
 
 @dataclass(frozen=True)
@@ -94,6 +95,7 @@ class TrainConfig:
     max_steps: int | None = None  # stop (with a checkpoint) after this many steps in all
     max_minutes: float | None = None  # stop (with a checkpoint) after this much wall time in this process
     bf16: bool = False
+    channels_last: bool = False  # NHWC / NDHWC weights and activations (cuDNN's native layouts)
     clip_grad: float | None = None  # max gradient norm; None: no clipping (the authors')
     workers: int = 4
     seed: int = 0
@@ -278,6 +280,8 @@ class Trainer:
         else:
             model = DCVSMNet(tuple(config.cost_volumes), config.max_disp, ops=config.ops)
         self.model = model.to(self.process.device).train()
+        if config.channels_last:
+            to_channels_last(self.model)  # before the optimiser: its state takes the parameters' layout
         self.optimizer = torch.optim.Adam(self.model.parameters(), lr=self.schedule.lr, betas=(0.9, 0.999))
         self.scheduler = torch.optim.lr_scheduler.MultiStepLR(self.optimizer, list(self.schedule.milestones),
                                                               self.schedule.gamma)
@@ -348,8 +352,11 @@ class Trainer:
     # -- one step
     def train_step(self, batch) -> float:
         c = self.config
+        left, right = batch["left"], batch["right"]
+        if c.channels_last:
+            left, right = (t.contiguous(memory_format=torch.channels_last) for t in (left, right))
         with torch.autocast(self.process.device.type, dtype=torch.bfloat16, enabled=c.bf16):
-            full, quarter = self.net(batch["left"], batch["right"])
+            full, quarter = self.net(left, right)
         loss = disparity_loss(full.float(), quarter.float(), batch["disparity"], max_disp=c.max_disp)
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
