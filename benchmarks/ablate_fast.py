@@ -1,7 +1,9 @@
 """What each rewrite of the fast path buys on this GPU: the fast path with all of them, then with
-each one left out in turn, in one process, batch 1, 192 disparities, random weights, PyTorch's
-default precision settings, for float32 and bfloat16. Medians of synchronised calls after a warm-up
-(which captures the CUDA graph). A rewrite that does not pay on a card shows here first.
+each one left out in turn, then with all of them again (drift), in one process, batch 1, 192
+disparities, the shipped weights, random images, PyTorch's default precision settings, for float32
+and bfloat16 (the rewrites for 16-bit precision only are not left out in float32). Medians of
+synchronised calls after a warm-up (which captures the CUDA graph). A rewrite that does not pay on a
+card shows here first; the disparity differences to the all-rewrites model are rounding.
 
     python benchmarks/ablate_fast.py --out DIR [--rounds 30] [--height 384 --width 1248] [--device cuda]
 
@@ -20,8 +22,7 @@ from unittest import mock
 
 import torch
 
-from dcvsmnet import DCVSMNet
-from dcvsmnet import fast
+from dcvsmnet import fast, load_pretrained
 from dcvsmnet.io import atomic_output
 from latency_vs_resolution import median_ms  # beside this file
 
@@ -31,17 +32,19 @@ REWRITES = {  # name of the function in dcvsmnet.fast -> its no-op
     "_keep_in_float32": lambda net: [],
     "_fold_depth": lambda net: None,
 }
+LOW_PRECISION_ONLY = {"_pad_input_channels", "_keep_in_float32"}
 DTYPES = {"fp32": torch.float32, "bf16": torch.bfloat16}
 
 
 def measure(height: int, width: int, rounds: int, device: torch.device) -> list[dict]:
     torch.manual_seed(0)
-    model = DCVSMNet(ops="reference").eval().to(device)
+    model = load_pretrained(device=device)
     left, right = (torch.randn(1, 3, height, width, device=device) for _ in range(2))
     rows = []
     for dtype_name, dtype in DTYPES.items():
         baseline = None
-        for left_out in (None, *REWRITES):
+        left_outs = [n for n in REWRITES if dtype in (torch.bfloat16, torch.float16) or n not in LOW_PRECISION_ONLY]
+        for left_out in (None, *left_outs, None):
             patch = mock.patch.object(fast, left_out, REWRITES[left_out]) if left_out else contextlib.nullcontext()
             with patch:
                 model_fast = fast.optimize_for_inference(model, dtype=dtype)
@@ -49,20 +52,23 @@ def measure(height: int, width: int, rounds: int, device: torch.device) -> list[
                 ms = median_ms(lambda: model_fast(left, right), rounds, warmup=5, device=device)
                 out = model_fast(left, right)
             baseline = out if baseline is None else baseline
+            diff = (out - baseline).abs()
             rows.append({"dtype": dtype_name, "left_out": left_out or "(none)", "median_ms": ms,
-                         "max_abs_diff_vs_all": (out - baseline).abs().max().item()})
+                         "max_abs_diff_vs_all": diff.max().item(),
+                         "frac_over_1px_vs_all": (diff > 1).float().mean().item()})
             print(f"{dtype_name} without {left_out}: {ms:.3f} ms", file=sys.stderr, flush=True)
             del model_fast
     return rows
 
 
 def markdown(rows: list[dict], header: str) -> str:
-    lines = [header, "", "| dtype | left out | median (ms) | vs all rewrites | max abs diff vs all (px) |",
-             "|---|---|---:|---:|---:|"]
+    lines = [header, "", "| dtype | left out | median (ms) | vs all rewrites | max abs diff vs all (px) "
+             "| share > 1 px |", "|---|---|---:|---:|---:|---:|"]
     for row in rows:
         all_on = next(r for r in rows if r["dtype"] == row["dtype"] and r["left_out"] == "(none)")
         lines.append(f"| {row['dtype']} | {row['left_out']} | {row['median_ms']:.3f} | "
-                     f"{row['median_ms'] / all_on['median_ms']:.2f}x | {row['max_abs_diff_vs_all']:.3g} |")
+                     f"{row['median_ms'] / all_on['median_ms']:.2f}x | {row['max_abs_diff_vs_all']:.3g} | "
+                     f"{100 * row['frac_over_1px_vs_all']:.3f} % |")
     return "\n".join(lines) + "\n"
 
 
@@ -81,7 +87,7 @@ def main() -> None:
     rows = measure(args.height, args.width, args.rounds, device)
     card = torch.cuda.get_device_name(device) if device.type == "cuda" else "CPU"
     header = (f"{card}, torch {torch.__version__}, {args.height}x{args.width}, batch 1, "
-              f"192 disparities, default precision; medians of {args.rounds} synchronised calls")
+              f"192 disparities, shipped weights, default precision; medians of {args.rounds} synchronised calls")
     with atomic_output(args.out / "ablate_fast.json") as f:
         f.write(json.dumps({"header": header, "rows": rows}, indent=1).encode())
     table = markdown(rows, header)

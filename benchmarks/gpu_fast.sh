@@ -1,44 +1,54 @@
 #!/usr/bin/env bash
-# The fast inference path (dcvsmnet.fast) on a GPU machine, in the same call as benchmarks/gpu.sh,
-# which builds the extension in place first:
+# The fast inference path (dcvsmnet.fast) on a GPU machine, in one call:
 #
-#   OUT=/tmp/gpu_out bash benchmarks/gpu.sh; OUT=/tmp/gpu_out bash benchmarks/gpu_fast.sh
+#   OUT=/tmp/gpu_out [PAIR=motorcycle.npz] bash benchmarks/gpu_fast.sh
 #
-# Runs the CUDA tests of tests/test_fast.py, times benchmarks/bench_fast.py on cuda (reference vs fast
-# float32 / bfloat16 at 384x1248: batch 1 at default precision and with TF32 off, batch 4), then
-# benchmarks/latency_vs_resolution.py. Files in $OUT: fast_tests.log, bench_fast.log,
-# bench_fast_cuda.json, bench_fast_cuda.md, latency_vs_resolution.{md,json,png,log}. Each stage has
-# a time limit (2 + 3 + 1.5 minutes; expected about 2.5 minutes in all on an H100, not yet measured), so
+# Builds the extension in place if it has no CUDA kernels yet, runs the CUDA tests of the fast path's
+# files, times benchmarks/bench_fast.py on cuda (reference vs fast float32 / bfloat16 at 384x1248:
+# batch 1 at default precision and with TF32 off, batch 4), leaves each rewrite out in turn
+# (benchmarks/ablate_fast.py), profiles the kernels (benchmarks/profile_fast.py), measures latency
+# against resolution and, with PAIR (the Motorcycle pair as an .npz, see motorcycle_vs_sgbm.py), the
+# shipped weights' accuracy on the GPU in fp32 and bf16. Everything lands in $OUT/fast.tar.gz (the
+# device returns only a handful of files); the tables are printed. Each stage has a time limit, so
 # that a hang still leaves the others' results.
 set -uo pipefail
 cd "$(dirname "$0")/.."
 OUT=${OUT:-$PWD/gpu_out}
 PY=${PYTHON:-python3}
-mkdir -p "$OUT"
-export PYTHONUNBUFFERED=1
+R=$OUT/fast
+mkdir -p "$R"
+export PYTHONUNBUFFERED=1 MAX_JOBS=${MAX_JOBS:-$(nproc)} DCVSM_CUDA=1
 export PYTHONPATH=$PWD:$PWD/python${PYTHONPATH:+:$PYTHONPATH}
 status=0
-"$PY" -c "import dcvsm_ext; assert dcvsm_ext.has_cuda(), 'no CUDA kernels in the build: run benchmarks/gpu.sh first'" || exit 1
 
-echo "== fast path: CUDA tests"
-SECONDS=0
-timeout 120 "$PY" -m pytest -q -m cuda -p no:cacheprovider -rfEs tests/test_fast.py >"$OUT/fast_tests.log" 2>&1 || status=1
-tail -8 "$OUT/fast_tests.log"
-echo "tests in ${SECONDS}s"
+{ date -u; nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader
+  "$PY" -c "import torch; print('torch', torch.__version__, 'cuda', torch.version.cuda)"; } | tee "$R/env.txt"
+if ! "$PY" -c "import dcvsm_ext, sys; sys.exit(0 if dcvsm_ext.has_cuda() else 1)" 2>/dev/null; then
+  SECONDS=0
+  timeout 300 "$PY" setup.py build_ext --inplace >"$R/build.log" 2>&1 || { tail -30 "$R/build.log"; exit 1; }
+  echo "built in ${SECONDS}s"
+fi
 
-echo "== fast path: benchmarks"
-SECONDS=0
-timeout 180 "$PY" -m pytest -q -p no:cacheprovider benchmarks/bench_fast.py -k cuda \
-  --benchmark-columns=min,median,max --benchmark-json="$OUT/bench_fast_cuda.json" >"$OUT/bench_fast.log" 2>&1 || status=1
-tail -3 "$OUT/bench_fast.log"
-[ -f "$OUT/bench_fast_cuda.json" ] && "$PY" benchmarks/bench_fast.py "$OUT/bench_fast_cuda.json" >"$OUT/bench_fast_cuda.md"
-echo "benchmarks in ${SECONDS}s"
-
-echo "== latency against resolution"
-SECONDS=0
-timeout 90 "$PY" benchmarks/latency_vs_resolution.py --out "$OUT" --rounds 10 >"$OUT/latency_vs_resolution.log" 2>&1 \
-  || { status=1; tail -20 "$OUT/latency_vs_resolution.log"; }
-echo "latency in ${SECONDS}s"
-[ -f "$OUT/bench_fast_cuda.md" ] && cat "$OUT/bench_fast_cuda.md"
-[ -f "$OUT/latency_vs_resolution.md" ] && cat "$OUT/latency_vs_resolution.md"
+stage() {  # stage NAME SECONDS COMMAND...: runs it with a time limit, its output in $R/NAME.log
+  local name=$1 limit=$2; shift 2
+  SECONDS=0
+  timeout "$limit" "$@" >"$R/$name.log" 2>&1 || { status=1; echo "== $name failed"; tail -15 "$R/$name.log"; }
+  echo "== $name: ${SECONDS}s"
+}
+stage tests 180 "$PY" -m pytest -q -m cuda -p no:cacheprovider -rfE tests/test_fast.py tests/test_ops_epilogue.py \
+  tests/test_ops_channels_last.py tests/test_train.py tests/test_procedural.py
+tail -2 "$R/tests.log"
+stage bench_fast 180 "$PY" -m pytest -q -p no:cacheprovider benchmarks/bench_fast.py -k cuda \
+  --benchmark-columns=min,median,max --benchmark-json="$R/bench_fast_cuda.json"
+[ -f "$R/bench_fast_cuda.json" ] && "$PY" benchmarks/bench_fast.py "$R/bench_fast_cuda.json" | tee "$R/bench_fast_cuda.md"
+stage ablate 120 "$PY" benchmarks/ablate_fast.py --out "$R"
+[ -f "$R/ablate_fast.md" ] && cat "$R/ablate_fast.md"
+stage profile 90 "$PY" benchmarks/profile_fast.py --out "$R"
+stage latency 90 "$PY" benchmarks/latency_vs_resolution.py --out "$R" --rounds 10
+[ -f "$R/latency_vs_resolution.md" ] && cat "$R/latency_vs_resolution.md"
+if [ -n "${PAIR:-}" ]; then
+  stage motorcycle 120 "$PY" benchmarks/motorcycle_vs_sgbm.py --device cuda --pair "$PAIR" --json "$R/motorcycle.json"
+  tail -6 "$R/motorcycle.log"
+fi
+tar -czf "$OUT/fast.tar.gz" -C "$OUT" fast && rm -rf "$R"
 exit $status

@@ -23,8 +23,8 @@ from dcvsmnet.blocks import Conv3d, ConvBnAct, ResidualBlock
 from dcvsmnet.evaluate import _as_predictor
 from dcvsmnet.fast import (FastDCVSMNet, _activation_slope, _ConvEpilogue, _DepthFolded, _fold_depth,
                            _FusedResidualBlock, _InFloat32, _OneDNNConvAct, _PaddedInput, _PhaseShuffle,
-                           _fuse_conv_epilogues, _pad_input_channels, _phase_conv, fold_batchnorm,
-                           optimize_for_inference)
+                           _fuse_conv_epilogues, _is_phase_decomposable, _pad_input_channels, _phase_conv,
+                           _rewrite_transposed_convolutions, fold_batchnorm, optimize_for_inference)
 
 from conftest import devices
 from test_model import _images, _randomize_batchnorm, requires_ext
@@ -148,6 +148,51 @@ def test_phase_convolution_is_the_transposed_one(conv_cls, size, bias):
         torch.testing.assert_close(out, expected, rtol=0, atol=1e-12)
 
 
+@pytest.mark.parametrize("kwargs", [dict(output_padding=1), dict(groups=2), dict(dilation=2),
+                                    dict(kernel_size=3), dict(stride=1)])
+def test_other_transposed_convolutions_are_not_phase_decomposed(kwargs):
+    args = dict(in_channels=4, out_channels=2, kernel_size=4, stride=2, padding=1) | kwargs
+    assert not _is_phase_decomposable(nn.ConvTranspose3d(**args))
+    assert _is_phase_decomposable(nn.ConvTranspose3d(4, 2, 4, 2, 1))
+
+
+def test_transposed_conv_bn_act_rewritten_keeps_its_activation():
+    """A folded transposed ConvBnAct with an activation (not in the default model: its 16 -> 1 one has
+    neither BatchNorm nor activation) becomes phase convolution -> same activation -> interleave."""
+    torch.manual_seed(3)
+    block = ConvBnAct(8, 3, 4, 2, padding=1, dims=3, transposed=True).eval()
+    _randomize_batchnorm(block, 4)
+    block.double()
+    x = torch.randn(1, 8, 3, 4, 5, dtype=torch.float64)
+    expected = block(x)
+    net = fold_batchnorm(nn.Sequential(copy.deepcopy(block)))
+    _rewrite_transposed_convolutions(net)
+    assert isinstance(net[0][1], _PhaseShuffle) and isinstance(net[0][0].act, nn.LeakyReLU)
+    torch.testing.assert_close(net(x), expected, rtol=0, atol=1e-12)
+
+
+def test_optimize_leaves_the_random_number_generator_alone(small_model):
+    state = torch.get_rng_state()
+    optimize_for_inference(small_model)
+    assert torch.equal(torch.get_rng_state(), state)
+
+
+def test_padded_input_is_zero_beyond_the_input():
+    """The appended channels are zeros (not whatever the allocator returns), in the input's layout."""
+    seen = []
+
+    class Record(nn.Module):
+        def forward(self, x):
+            seen.append(x)
+            return x
+
+    x = torch.randn(1, 3, 2, 4, 5).contiguous(memory_format=torch.channels_last_3d)
+    padded = _PaddedInput(Record(), 8)(x)
+    assert seen[0] is padded and padded.shape == (1, 8, 2, 4, 5)
+    assert torch.equal(padded[:, :3], x) and not padded[:, 3:].any()
+    assert padded.is_contiguous(memory_format=torch.channels_last_3d)
+
+
 def test_padded_input_channels_change_nothing():
     """The stems' input channels padded with zeros (what the CUDA bf16/fp16 path does): in float64 the
     network's disparity is the same, and only the 20- and 1-channel stems are padded (to 24 and 8)."""
@@ -176,9 +221,29 @@ def test_depth_one_convolutions_run_as_2d_ones():
     torch.testing.assert_close(_eager(folded, left, right), _eager(model, left, right), rtol=0, atol=1e-9)
     module = next(m for m in folded.modules() if isinstance(m, _DepthFolded))
     x = torch.randn(2, module.folded.conv.in_channels, 3, 6, 7, dtype=torch.float64)
-    y = module(x.contiguous(memory_format=torch.channels_last_3d))
-    assert y.is_contiguous(memory_format=torch.channels_last_3d)
+    x_last = x.contiguous(memory_format=torch.channels_last_3d)
+    seen = []
+    hook = module.folded.register_forward_pre_hook(lambda m, args: seen.append(args[0].data_ptr()))
+    y = module(x_last)
+    hook.remove()
+    assert seen == [x_last.data_ptr()] and y.is_contiguous(memory_format=torch.channels_last_3d)
     torch.testing.assert_close(y, module(x), rtol=0, atol=1e-12)
+
+
+def test_depth_folded_takes_a_residual_as_the_3d_epilogue_does():
+    torch.manual_seed(5)
+    three_d = _ConvEpilogue(nn.Conv3d(4, 6, (1, 3, 3), padding=(0, 1, 1), bias=True).double(), None)
+    x = torch.randn(2, 4, 3, 5, 6, dtype=torch.float64)
+    residual = torch.randn(2, 6, 3, 5, 6, dtype=torch.float64)
+    torch.testing.assert_close(_DepthFolded(three_d)(x, residual), three_d(x, residual), rtol=0, atol=1e-12)
+
+
+@pytest.mark.parametrize("kwargs", [dict(kernel_size=(3, 1, 1)), dict(kernel_size=(1, 3, 3), stride=(2, 1, 1)),
+                                    dict(kernel_size=(1, 3, 3), padding=(1, 1, 1))])
+def test_convolutions_reaching_along_depth_are_not_folded(kwargs):
+    net = nn.Sequential(_ConvEpilogue(nn.Conv3d(4, 4, bias=True, **kwargs), None))
+    _fold_depth(net)
+    assert isinstance(net[0], _ConvEpilogue)
 
 
 # ---- the fast network against the eager one --------------------------------------------------------
@@ -404,7 +469,7 @@ def test_cuda_low_precision_and_predict(device, dtype):
     truth = _eager(copy.deepcopy(model).double(), left.double(), right.double())
     fast = optimize_for_inference(model, dtype=dtype)
     # The stems run padded to 8 and 24 input channels, only the 1 -> 1 cost aggregation in float32
-    # (as a 2-D convolution, like every 1 x kh x kw one).
+    # (as a 2-D convolution, like every 1 x kh x kw one with a bias).
     assert sorted(m.channels for m in fast.net.modules() if isinstance(m, _PaddedInput)) == [8, 24]
     assert [type(m.module) for m in fast.net.modules() if isinstance(m, _InFloat32)] == [_DepthFolded]
     assert not any(isinstance(m, _ConvEpilogue) and m.conv.weight.dim() == 5 and m.conv.kernel_size[0] == 1

@@ -10,8 +10,11 @@ What it changes, in a deep copy (the model passed in is left as it is):
   (launch overhead gone); each convolution's bias, activation and residual sum in one pass
   (`dcvsm_ext.conv_epilogue`); CPU: every convolution on oneDNN (`DCVSMNet.use_onednn`), with its bias
   and activation applied inside the oneDNN call;
+- each hourglass's 16 -> 1 transposed convolution as an equivalent plain one (`_phase_conv`); on CUDA
+  the 1 x kh x kw 3-D convolutions as 2-D ones (`_DepthFolded`);
 - optionally bfloat16 (CUDA and CPU with AMX / avx512-bf16) or float16 (CUDA) convolutions under
-  autocast, with the top-k regression and the upsampling kept in float32.
+  autocast, with the top-k regression and the upsampling kept in float32; on CUDA the stems' inputs
+  padded to a multiple of 8 channels and the remaining odd-channel 3-D convolution in float32.
 
 In float32 it computes the eager network's disparity up to float32 rounding; in float64 to ~1e-12.
 Rounding can still flip a top-2 choice where two costs are nearly equal (random weights have many
@@ -116,19 +119,29 @@ def _is_phase_decomposable(conv: nn.Module | None) -> bool:
 def _phase_conv(conv: nn.modules.conv._ConvTransposeNd) -> nn.modules.conv._ConvNd:
     """The plain convolution (kernel 3, padding 1) with C_out * 2^k output channels, channel
     c * 2^k + phase, whose phases `_PhaseShuffle` interleaves into `conv`'s output (k spatial dims)."""
-    weight = conv.weight.to(torch.float64)  # [C_in, C_out, 4, ...]
+    weight = conv.weight.detach().to("cpu", torch.float64)  # [C_in, C_out, 4, ...]; folded on the CPU
     c_in, c_out, k = weight.shape[0], weight.shape[1], weight.dim() - 2
     spatial = "xyz"[:k]
     phases, taps = "abc"[:k], "tuv"[:k]
     # W'[o, a.., i, t..] = w[i, o, k..] * prod_d TAPS[a_d, t_d, k_d]
     terms = [f"io{spatial}"] + [f"{phases[d]}{taps[d]}{spatial[d]}" for d in range(k)]
     folded = torch.einsum(",".join(terms) + f"->o{phases}i{taps}", weight, *[_PHASE_TAPS] * k)
-    plain = {2: nn.Conv2d, 3: Conv3d}[k](c_in, c_out * 2 ** k, 3, padding=1, bias=conv.bias is not None,
-                                          device=conv.weight.device, dtype=conv.weight.dtype)
+    # skip_init: no random initialisation (it would advance the caller's RNG), the weights are set below
+    plain = torch.nn.utils.skip_init({2: nn.Conv2d, 3: Conv3d}[k], c_in, c_out * 2 ** k, 3, padding=1,
+                                     bias=conv.bias is not None, device=conv.weight.device,
+                                     dtype=conv.weight.dtype)
     plain.weight.copy_(folded.reshape(plain.weight.shape))
     if conv.bias is not None:
         plain.bias.copy_(conv.bias.repeat_interleave(2 ** k))
     return plain
+
+
+def _layout_of(x: torch.Tensor) -> torch.memory_format:
+    """x's memory format: channels-last (2-D or 3-D) when x is stored so and not also contiguous."""
+    channels_last = {4: torch.channels_last, 5: torch.channels_last_3d}.get(x.dim())
+    if channels_last is not None and x.is_contiguous(memory_format=channels_last) and not x.is_contiguous():
+        return channels_last
+    return torch.contiguous_format
 
 
 class _PhaseShuffle(nn.Module):
@@ -138,9 +151,8 @@ class _PhaseShuffle(nn.Module):
     def forward(self, y: torch.Tensor) -> torch.Tensor:
         k = y.dim() - 2
         b, c, size = y.shape[0], y.shape[1] >> k, y.shape[2:]
-        layout = {2: torch.channels_last, 3: torch.channels_last_3d}[k]
-        layout = layout if y.is_contiguous(memory_format=layout) and not y.is_contiguous() else torch.contiguous_format
-        out = torch.empty((b, c, *(2 * s for s in size)), dtype=y.dtype, device=y.device, memory_format=layout)
+        out = torch.empty((b, c, *(2 * s for s in size)), dtype=y.dtype, device=y.device,
+                          memory_format=_layout_of(y))
         # out[b, c, 2 m_1 + a_1, ...] = y[b, c * 2^k + (a_1, ..), m_1, ...]: one strided copy
         interleaved = out.view(b, c, *(n for s in size for n in (s, 2)))
         order = [0, 1, *(j for d in range(k) for j in (2 + k + d, 2 + d))]
@@ -160,8 +172,10 @@ def _rewrite_transposed_convolutions(net: nn.Module) -> None:
             conv = child._modules.get("conv") if isinstance(child, ConvBnAct) else None
             if (_is_phase_decomposable(conv) and "bn" not in child._modules and conv.weight.dim() == 5
                     and conv.out_channels % 8):
-                plain = ConvBnAct(conv.in_channels, conv.out_channels * 8, 3, dims=3, bn=False, act=None)
-                plain.conv = _phase_conv(conv)
+                phases = _phase_conv(conv)
+                with torch.device("meta"):  # a container for `phases`: nothing allocated or drawn
+                    plain = ConvBnAct(phases.in_channels, phases.out_channels, 3, dims=3, bn=False, act=None)
+                plain.conv = phases
                 if "act" in child._modules:
                     plain.act = child.act
                 setattr(parent, name, nn.Sequential(plain, _PhaseShuffle()))
@@ -269,17 +283,24 @@ class _DepthFolded(nn.Module):
     def __init__(self, module: _ConvEpilogue) -> None:
         super().__init__()
         c = module.conv
-        plain = nn.Conv2d(c.in_channels, c.out_channels, c.kernel_size[1:], c.stride[1:], c.padding[1:],
-                          c.dilation[1:], c.groups, device=c.weight.device, dtype=c.weight.dtype)
+        plain = torch.nn.utils.skip_init(nn.Conv2d, c.in_channels, c.out_channels, c.kernel_size[1:], c.stride[1:],
+                                         c.padding[1:], c.dilation[1:], c.groups, device=c.weight.device,
+                                         dtype=c.weight.dtype)
         with torch.no_grad():
             plain.weight.copy_(c.weight[:, :, 0])
             plain.bias.copy_(c.bias)
         self.folded = _ConvEpilogue(plain.requires_grad_(False), module.negative_slope)
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        b, c, d, h, w = x.shape
-        y = self.folded(x.permute(0, 2, 1, 3, 4).reshape(b * d, c, h, w))  # a view if x is channels-last
-        return y.view(b, d, *y.shape[1:]).permute(0, 2, 1, 3, 4)
+    def forward(self, x: torch.Tensor, residual: torch.Tensor | None = None) -> torch.Tensor:
+        d = x.shape[2]
+        y = self.folded(_fold(x), None if residual is None else _fold(residual))
+        return y.view(x.shape[0], d, *y.shape[1:]).permute(0, 2, 1, 3, 4)
+
+
+def _fold(x: torch.Tensor) -> torch.Tensor:
+    """Tensor[B, C, D, H, W] -> Tensor[B * D, C, H, W]: a view if x is channels_last_3d."""
+    b, c, d, h, w = x.shape
+    return x.permute(0, 2, 1, 3, 4).reshape(b * d, c, h, w)
 
 
 def _fold_depth(net: nn.Module) -> None:
@@ -289,7 +310,8 @@ def _fold_depth(net: nn.Module) -> None:
         for name, child in list(parent.named_children()):
             c = getattr(child, "conv", None)
             if (isinstance(child, _ConvEpilogue) and not c.transposed and c.weight.dim() == 5
-                    and c.kernel_size[0] == 1 and c.stride[0] == 1 and c.padding[0] == 0):
+                    and c.kernel_size[0] == 1 and c.stride[0] == 1 and isinstance(c.padding, tuple)
+                    and c.padding[0] == 0):
                 setattr(parent, name, _DepthFolded(child))
 
 
@@ -350,12 +372,8 @@ class _PaddedInput(nn.Module):
         self.module, self.channels = module, channels
 
     def forward(self, x: torch.Tensor, *args, **kwargs) -> torch.Tensor:
-        c, layout = x.shape[1], torch.channels_last_3d
-        layout = layout if x.is_contiguous(memory_format=layout) else torch.contiguous_format
-        padded = torch.empty((x.shape[0], self.channels, *x.shape[2:]), dtype=x.dtype, device=x.device,
-                             memory_format=layout)
-        padded[:, :c].copy_(x)
-        padded[:, c:].zero_()
+        # One pass; F.pad keeps a channels_last_3d layout.
+        padded = F.pad(x, (0, 0) * (x.dim() - 2) + (0, self.channels - x.shape[1]))
         return self.module(padded, *args, **kwargs)
 
 
@@ -591,7 +609,7 @@ def optimize_for_inference(model: DCVSMNet, *, dtype: torch.dtype = torch.float3
     net.ops = get_ops("ext")
     fold_batchnorm(net)  # in the model's own precision, before any cast (the fold is computed in float64)
     net.batch_views = True
-    _rewrite_transposed_convolutions(net)
+    _rewrite_transposed_convolutions(net)  # first: its plain convolutions then get the oneDNN / epilogue fusion
     net.use_onednn(device.type == "cpu" and dtype == torch.float32)  # oneDNN takes bfloat16 by itself
     if device.type == "cpu" and dtype in (torch.float32, torch.bfloat16) and _has_onednn_fusion():
         _fuse_conv_activations(net)
@@ -607,7 +625,7 @@ def optimize_for_inference(model: DCVSMNet, *, dtype: torch.dtype = torch.float3
         for p, weight in zip(m.parameters(), weights):
             p.data = weight
     if device.type == "cuda" and channels_last:
-        _fold_depth(net)  # after the float32 wrapping, which it reaches into
+        _fold_depth(net)  # after the float32 weights are restored: it copies the weights it folds
     for m in net.modules():
         if isinstance(m, (nn.LeakyReLU, nn.ReLU)):
             m.inplace = True  # each activation follows a convolution whose output nothing else reads
