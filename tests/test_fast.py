@@ -21,8 +21,8 @@ import dcvsmnet
 from dcvsmnet import VARIANTS, DCVSMNet
 from dcvsmnet.blocks import Conv3d, ConvBnAct, ResidualBlock
 from dcvsmnet.evaluate import _as_predictor
-from dcvsmnet.fast import (FastDCVSMNet, _ConvEpilogue, _FusedResidualBlock, _OneDNNConvAct, fold_batchnorm,
-                           optimize_for_inference)
+from dcvsmnet.fast import (FastDCVSMNet, _ConvEpilogue, _FusedResidualBlock, _InFloat32, _OneDNNConvAct,
+                           _fuse_conv_epilogues, _keep_in_float32, fold_batchnorm, optimize_for_inference)
 
 from conftest import devices
 from test_model import _images, _randomize_batchnorm, requires_ext
@@ -125,6 +125,27 @@ def test_conv_epilogue_module_is_conv_then_act(conv, act):
     assert torch.equal(fused(x), plain if act is None else act(plain))
     residual = torch.randn(plain.shape, dtype=torch.float64)
     assert torch.equal(fused(x, residual=residual), (plain + residual) if act is None else act(plain + residual))
+
+
+def test_odd_channel_3d_convolutions_stay_in_float32():
+    """What the CUDA bf16/fp16 path keeps in float32 (run here on the CPU): the 3-D convolutions with a
+    channel count that is not a multiple of 8, each computing in float32 with autocast off."""
+    net = fold_batchnorm(copy.deepcopy(_model(seed=11)))
+    _fuse_conv_epilogues(net)
+    wrapped = _keep_in_float32(net)
+    channels = sorted((m.module.conv.in_channels, m.module.conv.out_channels) for m in wrapped)
+    # the gwc and norm-correlation stems, each hourglass's last upsampling, the cost aggregation
+    assert channels == [(1, 1), (1, 8), (16, 1), (16, 1), (20, 8)]
+    stem = next(m for m in wrapped if m.module.conv.in_channels == 20)
+    x = torch.randn(1, 20, 4, 6, 8)
+    expected = stem.module(x)
+    net.to(torch.bfloat16)
+    for m in wrapped:
+        m.float()  # what optimize_for_inference does: these keep float32 weights
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        out = stem(x.bfloat16())
+    assert out.dtype == torch.float32
+    torch.testing.assert_close(out, expected, rtol=1e-2, atol=1e-2)  # the input was rounded to bfloat16
 
 
 # ---- the fast network against the eager one --------------------------------------------------------

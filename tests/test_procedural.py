@@ -293,9 +293,17 @@ def test_dataset_argument_errors(args, kwargs, message):
 def test_whole_batch_rendering_changes_nothing(monkeypatch):
     # On a GPU the whole batch is rendered at once, each sample with the others' layers as padding: the
     # same pixels as one sample at a time (checked here on the CPU, with the GPU's split).
-    scene = draw_scenes([21, 22, 23], H, W, max_disp=MAX_DISP)
+    # 160 rows: the CPU reference renders them in three bands of CPU_BAND rows.
+    scene = draw_scenes([21, 22, 23], 160, W, max_disp=MAX_DISP)
     one_by_one = render(scene, labels=True)
-    monkeypatch.setattr(procedural, "_render_groups", lambda device, batch, height: ([slice(0, batch)], height))
+    calls = []
+
+    def whole_batch(device, batch, height):
+        calls.append(batch)
+        return [slice(0, batch)], height
+
+    monkeypatch.setattr(procedural, "_render_groups", whole_batch)
     together = render(scene, labels=True)
+    assert calls == [3] and 160 > 2 * procedural.CPU_BAND
     for name in one_by_one:
         assert torch.equal(one_by_one[name], together[name]), name

@@ -7,14 +7,15 @@ import pathlib
 import socket
 import subprocess
 import sys
+import threading
 
 import numpy as np
 import pytest
 import torch
 
 from dcvsmnet import io
-from dcvsmnet.train import (LOG_FILE, STATE_FILE, TrainConfig, Trainer, color_jitter, occlusion_patch, scene_numbers,
-                            train)
+from dcvsmnet.train import (LOG_FILE, STATE_FILE, TrainConfig, Trainer, _one_ahead, color_jitter, occlusion_patch,
+                            scene_numbers, train)
 
 from conftest import devices
 
@@ -215,11 +216,40 @@ def test_batches_made_ahead_are_the_batches_made_in_line(tmp_path, device):
         assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
 
 
+def test_batches_made_ahead_pass_on_errors_and_stop_cleanly():
+    def make(item):
+        if item == 2:
+            raise ValueError("no scene 2")
+        return {"x": torch.tensor([item])}
+
+    stream = _one_ahead(make, range(4))
+    assert [next(stream)["x"].item() for _ in range(2)] == [0, 1]
+    with pytest.raises(ValueError, match="no scene 2"):
+        next(stream)
+    early = _one_ahead(make, range(2))
+    next(early)
+    early.close()  # a run that stops mid-epoch: the batch in flight is waited for, no thread is left
+    assert not any(t.name.startswith("dcvsm-batches") for t in threading.enumerate())
+
+
+@pytest.mark.parametrize("device", devices()[1:])
+def test_a_batch_made_ahead_on_cuda_is_complete_when_handed_over(device):
+    """The side stream is still busy (a long sleep, then the fill) when the batch is handed over: the
+    caller's stream must wait for it."""
+    def make(item):
+        torch.cuda._sleep(50_000_000)  # about 25 ms of GPU time on the side stream
+        return {"x": torch.full((1 << 20,), float(item), device=device)}
+
+    stream = torch.cuda.Stream(torch.device(device))
+    for item, batch in enumerate(_one_ahead(make, range(3), stream)):
+        assert torch.equal(batch["x"], torch.full_like(batch["x"], float(item))), item
+
+
 def _one_ahead_off(trainer):
     """trainer.batches() with the background thread replaced by the plain loop."""
     train_module = sys.modules["dcvsmnet.train"]  # `dcvsmnet.train` the attribute is the function
     original = train_module._one_ahead
-    train_module._one_ahead = lambda make, items, device: map(make, items)
+    train_module._one_ahead = lambda make, items, stream: map(make, items)
     try:
         return list(trainer.batches())[:1]
     finally:

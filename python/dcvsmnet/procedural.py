@@ -361,8 +361,8 @@ def render(scene: Scene, *, device="cpu", photometric: bool = True, labels: bool
 def _render_groups(device: torch.device, batch: int, height: int) -> tuple[list[slice], int]:
     """How `render` splits the work: (groups of samples rendered together, rows per band). On the CPU one
     sample at a time in bands of rows, each with only the layers that reach them, saves most of the work;
-    on a GPU the whole batch at once is faster (few launches, no host syncs per sample; a sample's padding
-    layers cover nothing). The pixels are the same either way."""
+    on a GPU the whole batch at once is faster (few launches, no per-sample layer selection; a sample's
+    padding layers cover nothing). The pixels are the same either way."""
     if device.type == "cpu":
         return [slice(b, b + 1) for b in range(batch)], CPU_BAND
     return [slice(0, batch)], height

@@ -291,9 +291,13 @@ class Trainer:
             self.net = torch.nn.parallel.DistributedDataParallel(self.model, device_ids=ids)
         if config.dataset in FILE_DATASETS:
             self._prepare_files()
+        # Where procedural batches are rendered ahead: one stream for the run (the caching allocator keeps
+        # its blocks per stream, so a new stream each epoch could not reuse the last one's).
+        self.batch_stream = None
         if self.process.device.type == "cuda":
             # Autotuned kernels: faster, but on a GPU a resumed run then matches only to rounding.
             torch.backends.cudnn.benchmark = True
+            self.batch_stream = torch.cuda.Stream(self.process.device)
 
     # -- data
     def _prepare_files(self) -> None:
@@ -326,13 +330,15 @@ class Trainer:
         c, p = self.config, self.process
         steps = self.steps_per_epoch()
         if c.dataset == "procedural":
+            epoch, patch_probability = self.epoch, self.schedule.occlusion_patch_probability  # fixed for the thread
+
             def batch_at(position):
-                numbers = scene_numbers(self.epoch * steps + position, c.batch_size, p.rank, p.world_size)
+                numbers = scene_numbers(epoch * steps + position, c.batch_size, p.rank, p.world_size)
                 scene = generate([_training_seed(c.seed, n) for n in numbers], *c.crop, max_disp=c.max_disp,
                                  device=p.device)
-                return _augment_batch(scene, c.seed, self.epoch, numbers[0], self.schedule.occlusion_patch_probability)
+                return _augment_batch(scene, c.seed, epoch, numbers[0], patch_probability)
 
-            yield from _one_ahead(batch_at, range(self.position, steps), p.device)
+            yield from _one_ahead(batch_at, range(self.position, steps), self.batch_stream)
             return
         sampler = torch.utils.data.DistributedSampler(self.train_set, p.world_size, p.rank, shuffle=True,
                                                       seed=c.seed, drop_last=True)
@@ -571,33 +577,36 @@ def _augment_batch(scene: dict, seed: int, epoch: int, first: int, patch_probabi
     return {key: torch.stack(views) for key, views in zip(("left", "right", "disparity"), zip(*samples))}
 
 
-def _one_ahead(make, items, device: torch.device):
+def _one_ahead(make, items, stream: torch.cuda.Stream | None = None):
     """make(item) for each item, the next one made in a background thread while the caller works on the
     current one: drawing and rendering a procedural batch (CPU scene drawing, then GPU rendering, 48 ms
-    of a 194 ms step at batch 8 on an H200) overlap the training step instead of preceding it. On CUDA
-    the thread renders on its own stream; the caller's stream waits for it before using a batch. The
-    batches are the same as made in line: each is a function of its item alone."""
-    side = torch.cuda.Stream(device) if device.type == "cuda" else None
+    of a 194 ms step at batch 8 on an H200) overlap the training step instead of preceding it. With a
+    CUDA `stream` the thread renders on it; the caller's stream waits for it before using a batch. The
+    batches are the same as made in line: each is a function of its item alone. An error in `make`
+    reaches the caller at the batch it would have been."""
 
     def produce(item):
-        if side is None:
+        if stream is None:
             return make(item), None
-        with torch.cuda.stream(side):
+        with torch.cuda.stream(stream):
             batch = make(item)
             done = torch.cuda.Event()
-            done.record(side)
+            done.record(stream)
         return batch, done
 
     def hand_over(made):
         batch, done = made
         if done is not None:
-            stream = torch.cuda.current_stream(device)
-            stream.wait_event(done)
+            current = torch.cuda.current_stream(stream.device)
+            current.wait_event(done)
             for tensor in batch.values():
-                tensor.record_stream(stream)  # the side stream's allocations are now used on this one
+                tensor.record_stream(current)  # the side stream's allocations are now used on this one
         return batch
 
-    with concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="dcvsm-batches") as pool:
+    # The thread's current device is the stream's from the start: leaving `torch.cuda.stream` restores the
+    # thread's device, and a default device 0 would open a CUDA context on GPU 0 for every DDP rank.
+    setup = dict(initializer=torch.cuda.set_device, initargs=(stream.device,)) if stream is not None else {}
+    with concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="dcvsm-batches", **setup) as pool:
         pending = None
         for item in items:
             ahead = pool.submit(produce, item)
