@@ -24,7 +24,8 @@ from dcvsmnet.evaluate import _as_predictor
 from dcvsmnet.fast import (FastDCVSMNet, _activation_slope, _ConvEpilogue, _DepthFolded, _fold_depth,
                            _FusedResidualBlock, _InFloat32, _OneDNNConvAct, _PaddedInput, _PhaseShuffle,
                            _fuse_conv_epilogues, _is_phase_decomposable, _keep_in_float32, _pad_input_channels,
-                           _phase_conv, _rewrite_transposed_convolutions, fold_batchnorm, optimize_for_inference)
+                           _phase_conv, _rewrite_transposed_convolutions, _transform, fold_batchnorm,
+                           optimize_for_inference)
 
 from conftest import devices
 from test_model import _images, _randomize_batchnorm, requires_ext
@@ -280,6 +281,21 @@ def test_fast_float64_matches_eager(variant, size):
     out = fast(left, right)
     assert out.dtype == torch.float64 and out.shape == (1, *size)
     torch.testing.assert_close(out, _eager(model, left, right), rtol=0, atol=1e-9)
+
+
+@pytest.mark.parametrize("variant", ["gwc_and_norm_correlation", "gwc_subtract_and_concat"])
+def test_the_cuda_rewrites_compose(variant):
+    """The sequence of rewrites the CUDA path applies (epilogues, phase convolutions, depth-folded 2-D
+    convolutions, channels-last), run here on the CPU in float64: the eager network's disparity to ~1e-12."""
+    model = _model(seed=12, variant=variant).double()
+    left, right = (t.double() for t in _images(1, 64, 128, seed=13))
+    net = copy.deepcopy(model)
+    _transform(net, "cuda", torch.float64, channels_last=True)
+    assert any(isinstance(m, _DepthFolded) for m in net.modules())
+    assert any(isinstance(m, _PhaseShuffle) for m in net.modules())
+    assert not any(isinstance(m, _OneDNNConvAct) for m in net.modules())
+    left, right = (t.contiguous(memory_format=torch.channels_last) for t in (left, right))
+    torch.testing.assert_close(_eager(net, left, right), _eager(model, left, right), rtol=0, atol=1e-9)
 
 
 def test_fast_float32_matches_eager():

@@ -564,6 +564,39 @@ class FastDCVSMNet(nn.Module):
         return f"dtype={self.dtype}, {layout}, cuda_graphs={self.cuda_graphs}, max_graphs={self.max_graphs}"
 
 
+def _transform(net: DCVSMNet, target: str, dtype: torch.dtype, channels_last: bool) -> None:
+    """In place: every rewrite of `optimize_for_inference` for the device type `target` ("cpu" or
+    "cuda") and the precision `dtype`, in order. `target` is given, not read from the weights, so
+    that the CUDA sequence can be checked on the CPU in float64 (tests/test_fast.py)."""
+    net.ops = get_ops("ext")
+    fold_batchnorm(net)  # in the model's own precision, before any cast (the fold is computed in float64)
+    net.batch_views = True
+    _rewrite_transposed_convolutions(net)  # first: its plain convolutions then get the oneDNN / epilogue fusion
+    net.use_onednn(target == "cpu" and dtype == torch.float32)  # oneDNN takes bfloat16 by itself
+    if target == "cpu" and dtype in (torch.float32, torch.bfloat16) and _has_onednn_fusion():
+        _fuse_conv_activations(net)
+    elif target == "cuda" or dtype in (torch.float32, torch.float64):  # the CPU epilogue: float32/64
+        _fuse_conv_epilogues(net)
+    _fuse_residual_sums(net)
+    cuda_16_bits = target == "cuda" and dtype in _LOW_PRECISION
+    if cuda_16_bits:
+        _pad_input_channels(net)
+    in_float32 = _keep_in_float32(net) if cuda_16_bits else []
+    float32_weights = [[p.data.float() for p in m.parameters()] for m in in_float32]
+    net.to(dtype)  # bfloat16/float16 weights too: autocast then casts only activations that enter as float32
+    for m, weights in zip(in_float32, float32_weights):
+        for p, weight in zip(m.parameters(), weights):
+            p.data = weight
+    if target == "cuda" and channels_last:
+        _fold_depth(net)  # after the float32 weights are restored: it copies the weights it folds
+    for m in net.modules():
+        if isinstance(m, (nn.LeakyReLU, nn.ReLU)):
+            m.inplace = True  # each activation follows a convolution whose output nothing else reads
+    net.requires_grad_(False)
+    if channels_last:
+        to_channels_last(net)
+
+
 def optimize_for_inference(model: DCVSMNet, *, dtype: torch.dtype = torch.float32, height: int | None = None,
                            width: int | None = None, batch_size: int | None = None, cuda_graphs: bool = True,
                            channels_last: bool = True, max_graphs: int = 4,
@@ -606,32 +639,7 @@ def optimize_for_inference(model: DCVSMNet, *, dtype: torch.dtype = torch.float3
         raise ValueError(f"max_graphs must be an int >= 0, got {max_graphs!r}")
 
     net = copy.deepcopy(model).eval()
-    net.ops = get_ops("ext")
-    fold_batchnorm(net)  # in the model's own precision, before any cast (the fold is computed in float64)
-    net.batch_views = True
-    _rewrite_transposed_convolutions(net)  # first: its plain convolutions then get the oneDNN / epilogue fusion
-    net.use_onednn(device.type == "cpu" and dtype == torch.float32)  # oneDNN takes bfloat16 by itself
-    if device.type == "cpu" and dtype in (torch.float32, torch.bfloat16) and _has_onednn_fusion():
-        _fuse_conv_activations(net)
-    elif device.type == "cuda" or dtype in (torch.float32, torch.float64):  # the CPU epilogue: float32/64
-        _fuse_conv_epilogues(net)
-    _fuse_residual_sums(net)
-    if device.type == "cuda" and dtype in _LOW_PRECISION:
-        _pad_input_channels(net)
-    in_float32 = _keep_in_float32(net) if device.type == "cuda" and dtype in _LOW_PRECISION else []
-    float32_weights = [[p.data.float() for p in m.parameters()] for m in in_float32]
-    net.to(dtype)  # bfloat16/float16 weights too: autocast then casts only activations that enter as float32
-    for m, weights in zip(in_float32, float32_weights):
-        for p, weight in zip(m.parameters(), weights):
-            p.data = weight
-    if device.type == "cuda" and channels_last:
-        _fold_depth(net)  # after the float32 weights are restored: it copies the weights it folds
-    for m in net.modules():
-        if isinstance(m, (nn.LeakyReLU, nn.ReLU)):
-            m.inplace = True  # each activation follows a convolution whose output nothing else reads
-    net.requires_grad_(False)
-    if channels_last:
-        to_channels_last(net)
+    _transform(net, device.type, dtype, channels_last)
     fast = FastDCVSMNet(net, dtype, cuda_graphs=cuda_graphs, channels_last=channels_last,
                         max_graphs=max_graphs, compiled=compile)
     if height is not None and device.type == "cuda" and cuda_graphs:
