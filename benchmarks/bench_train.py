@@ -31,6 +31,7 @@ def test_train_step_256x512_batch8(benchmark, tmp_path, precision, layout, data)
     trainer = Trainer(TrainConfig("procedural", str(tmp_path), batch_size=BATCH, crop=CROP,
                                   bf16=precision == "bf16", channels_last=layout == "channels_last",
                                   device="cuda", epoch_size=10**6))
+    torch.cuda.reset_peak_memory_stats()  # this case's peak, not an earlier case's
     stream = trainer.batches()
     fixed = next(stream)
     for _ in range(3):  # warm-up: cuDNN autotuning, allocator

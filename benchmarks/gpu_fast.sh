@@ -9,9 +9,12 @@
 # (benchmarks/ablate_fast.py), profiles the kernels (benchmarks/profile_fast.py), measures latency
 # against resolution and, with PAIR (the Motorcycle pair as an .npz, see motorcycle_vs_sgbm.py), the
 # shipped weights' accuracy on the GPU in fp32 and bf16. Everything lands in $OUT/fast.tar.gz (the
-# device returns only a handful of files); the tables are printed. Each stage has a time limit, so
-# that a hang still leaves the others' results.
+# device returns only a handful of files); the tables are printed. Each stage has a time limit, cut to
+# what is left of LIMIT (default 560 s from the start, inside the device's 600 s per call), so that a
+# hang still leaves the others' results and the packing.
 set -uo pipefail
+START=$(date +%s)
+LIMIT=${LIMIT:-560}
 cd "$(dirname "$0")/.."
 OUT=${OUT:-$PWD/gpu_out}
 PY=${PYTHON:-python3}
@@ -25,14 +28,16 @@ status=0
   "$PY" -c "import torch; print('torch', torch.__version__, 'cuda', torch.version.cuda)"; } | tee "$R/env.txt"
 if ! "$PY" -c "import dcvsm_ext, sys; sys.exit(0 if dcvsm_ext.has_cuda() else 1)" 2>/dev/null; then
   SECONDS=0
-  timeout 300 "$PY" setup.py build_ext --inplace >"$R/build.log" 2>&1 || { tail -30 "$R/build.log"; exit 1; }
+  timeout -k 10 300 "$PY" setup.py build_ext --inplace >"$R/build.log" 2>&1 || { tail -30 "$R/build.log"; exit 1; }
   echo "built in ${SECONDS}s"
 fi
 
 stage() {  # stage NAME SECONDS COMMAND...: runs it with a time limit, its output in $R/NAME.log
-  local name=$1 limit=$2; shift 2
+  local name=$1 limit=$2 left=$(( LIMIT - ($(date +%s) - START) )); shift 2
+  (( left < limit )) && limit=$left
+  if (( limit < 10 )); then status=1; echo "== $name skipped: no time left"; return; fi
   SECONDS=0
-  timeout "$limit" "$@" >"$R/$name.log" 2>&1 || { status=1; echo "== $name failed"; tail -15 "$R/$name.log"; }
+  timeout -k 5 "$limit" "$@" >"$R/$name.log" 2>&1 || { status=1; echo "== $name failed"; tail -15 "$R/$name.log"; }
   echo "== $name: ${SECONDS}s"
 }
 stage tests 180 "$PY" -m pytest -q -m cuda -p no:cacheprovider -rfE tests/test_fast.py tests/test_ops_epilogue.py \

@@ -34,6 +34,20 @@ def test_a_few_steps_overfit_a_fixed_procedural_batch(tmp_path):
     assert np.mean(losses[-5:]) < 0.5 * np.mean(losses[:3]), losses
 
 
+def test_a_state_saved_before_a_new_option_resumes_with_its_default(tmp_path):
+    """A train_state.pt written before TrainConfig grew a field (channels_last) resumes as a run with
+    that field's default, and only then."""
+    config = dict(max_steps=1, checkpoint_every=1, **TINY)
+    train(TrainConfig("procedural", str(tmp_path), **config))
+    state = torch.load(tmp_path / STATE_FILE, weights_only=False)
+    del state["config"]["channels_last"]
+    torch.save(state, tmp_path / STATE_FILE)
+    with pytest.raises(ValueError, match="another run .*channels_last False -> True"):
+        train(TrainConfig("procedural", str(tmp_path), resume=True, **{**config, "channels_last": True}))
+    train(TrainConfig("procedural", str(tmp_path), resume=True, **{**config, "max_steps": 2}))
+    assert torch.load(tmp_path / STATE_FILE, weights_only=False)["step"] == 2
+
+
 def test_a_killed_run_resumes_to_the_same_losses(tmp_path, monkeypatch):
     # 2 epochs of 3 steps, a checkpoint every 2 steps (so the one it resumes from is mid-epoch),
     # validation after every epoch.
@@ -218,6 +232,33 @@ def test_channels_last_trains_the_same_model(tmp_path, device):
     assert loss_last == pytest.approx(loss, rel=1e-9)
     for a, b in zip(grads_last, grads):
         torch.testing.assert_close(a, b, rtol=0, atol=1e-9 * b.abs().max().item() + 1e-15)
+
+
+@pytest.mark.parametrize("device", devices())
+def test_channels_last_runs_3d_layers_in_ndhwc(tmp_path, device):
+    """In float32 (cuDNN runs float64 in NCDHW whatever the weights, so the test above cannot see this) a
+    --channels-last run's 3-D convolutions do output channels_last_3d, and a step's loss is the default
+    layout's (TF32 off)."""
+    tf32 = torch.backends.cudnn.allow_tf32
+    torch.backends.cudnn.allow_tf32 = False
+    try:
+        losses = {}
+        for channels_last in (False, True):
+            trainer = Trainer(TrainConfig("procedural", str(tmp_path / str(channels_last)), device=device,
+                                          channels_last=channels_last, **TINY))
+            ndhwc = []
+            hooks = [m.register_forward_hook(lambda m, args, out: ndhwc.append(
+                out.is_contiguous(memory_format=torch.channels_last_3d) and not out.is_contiguous()))
+                for m in trainer.model.modules() if isinstance(m, torch.nn.Conv3d)]
+            batch = next(trainer.batches())
+            losses[channels_last] = [trainer.train_step(batch) for _ in range(3)]
+            for hook in hooks:
+                hook.remove()
+            assert any(ndhwc) == channels_last
+        assert losses[True][0] == pytest.approx(losses[False][0], rel=1e-4)
+        assert np.isfinite(losses[True]).all()
+    finally:
+        torch.backends.cudnn.allow_tf32 = tf32
 
 
 @pytest.mark.parametrize("device", devices())

@@ -439,7 +439,9 @@ class Trainer:
         if not path.is_file():
             raise ValueError(f"--resume: no {STATE_FILE} in {self.output}")
         state = torch.load(path, map_location="cpu", weights_only=False)
-        saved = {**state["config"], "world_size": state["world_size"]}
+        # A field added since that state was saved counts as its default (the run had it so).
+        defaults = {f.name: f.default for f in dataclasses.fields(TrainConfig)}
+        saved = {**defaults, **state["config"], "world_size": state["world_size"]}
         wanted = {**dataclasses.asdict(self.config), "world_size": self.process.world_size}
         differ = [f"{k} {_plain(saved.get(k))} -> {_plain(wanted[k])}" for k in RUN_DEFINING + ("world_size",)
                   if _plain(saved.get(k)) != _plain(wanted[k])]
