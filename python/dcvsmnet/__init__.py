@@ -4,6 +4,7 @@ from .backend import OpSet, get_ops
 from .checkpoint import load_checkpoint, save_checkpoint
 from .config import VARIANTS, DCVSMNetConfig, get_variant
 from .datasets import list_samples, load_sample
+from .depth import StereoGeometry, disparity_to_depth
 from .evaluate import evaluate
 from .export import export_onnx
 from .fast import FastDCVSMNet, optimize_for_inference
@@ -24,6 +25,8 @@ __all__ = [
     "load_checkpoint",
     "save_checkpoint",
     "predict",
+    "disparity_to_depth",
+    "StereoGeometry",
     "load_pretrained",
     "has_pretrained",
     "list_samples",

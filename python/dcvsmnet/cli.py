@@ -26,6 +26,7 @@ from .backend import get_ops
 from .checkpoint import load_checkpoint
 from .config import DCVSMNetConfig
 from .datasets import DATASETS, SPLITS, list_samples
+from .depth import StereoGeometry, disparity_to_depth
 from .evaluate import evaluate, get_protocol, output_paths, require_ground_truth
 from .inference import parse_device, predict
 from .metrics import bad_pixel_rate, d1_error, end_point_error
@@ -185,8 +186,26 @@ def find_pairs(left: str, right: str) -> list[tuple[pathlib.Path, pathlib.Path]]
     return pairs
 
 
+def stereo_geometry(args) -> StereoGeometry | None:
+    """--calib, or --focal and --baseline (with --doffs): the geometry for depth output; None: disparity."""
+    given = [name for name in ("focal", "baseline", "doffs") if getattr(args, name) is not None]
+    if args.calib is not None:
+        if given:
+            raise UsageError(f"--calib gives the geometry: leave out --{', --'.join(given)}")
+        return StereoGeometry.from_calib(args.calib)
+    if not given:
+        return None
+    if args.focal is None or args.baseline is None:
+        raise UsageError("depth needs --focal and --baseline (or --calib)")
+    try:
+        return StereoGeometry(args.focal, args.baseline, args.doffs or 0.0)
+    except ValueError as error:
+        raise UsageError(f"--{error}") from None
+
+
 def infer(args) -> int:
     pairs = find_pairs(args.left, args.right)
+    geometry = stereo_geometry(args)
     output = pathlib.Path(args.output)
     many = len(pairs) > 1 or output.is_dir() or not output.suffix
     if many:
@@ -195,6 +214,8 @@ def infer(args) -> int:
         if output.suffix.lower() not in io.DISPARITY_WRITERS:
             raise UsageError(f"{output}: unknown output format {output.suffix!r} (use .pfm, .png or .npy)")
         targets = [output]
+    if geometry is not None and targets[0].suffix.lower() == ".png":
+        raise UsageError("depth goes to .pfm or .npy files (float maps); .png holds KITTI disparities")
     if args.color:
         if many:
             raise UsageError("--color names one file: use it with a single pair")
@@ -219,7 +240,7 @@ def infer(args) -> int:
         else:
             disparities = [predict(model, l, r) for l, r in batch]
         for target, disparity in zip(targets[start:start + args.batch_size], disparities):
-            io.write_disparity(target, disparity)
+            io.write_disparity(target, disparity if geometry is None else disparity_to_depth(disparity, geometry))
             progress(target)
     if args.color:
         write_png(args.color, colorize(disparities[0], float(np.nanmax(disparities[0]))))
@@ -484,6 +505,12 @@ def make_parser() -> argparse.ArgumentParser:
     p.add_argument("--color", help="also write a colourised PNG of the disparity (one pair)")
     p.add_argument("--batch-size", type=int, default=1)
     p.add_argument("--overwrite", action="store_true")
+    depth = p.add_argument_group("depth instead of disparity (.pfm or .npy): focal * baseline / (disparity + doffs)")
+    depth.add_argument("--calib", help="a Middlebury / ETH3D calib.txt (cam0, baseline, doffs) for the images' "
+                                       "own resolution")
+    depth.add_argument("--focal", type=float, help="focal length in pixels of the input images")
+    depth.add_argument("--baseline", type=float, help="the cameras' distance; the depth comes in its unit")
+    depth.add_argument("--doffs", type=float, help="x-difference of the principal points in pixels (default 0)")
     add_model_options(p)
     add_fast_options(p)
     p.set_defaults(run=infer)

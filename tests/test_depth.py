@@ -1,0 +1,110 @@
+"""Depth from disparity: the formula, the invalid pixels, the calib.txt reader, `dcvsm infer` with depth."""
+
+import numpy as np
+import pytest
+import torch
+
+from dcvsmnet import StereoGeometry, disparity_to_depth, io
+from dcvsmnet.cli import main
+
+from test_cli import FAST, run, write_pair
+
+# Middlebury 2014's Motorcycle calib.txt (full resolution), as published.
+MOTORCYCLE_CALIB = """cam0=[3979.911 0 1244.772; 0 3979.911 1019.507; 0 0 1]
+cam1=[3979.911 0 1369.115; 0 3979.911 1019.507; 0 0 1]
+doffs=124.343
+baseline=193.001
+width=2964
+height=1988
+ndisp=270
+isint=0
+vmin=23
+vmax=245
+dyavg=0
+dymax=0
+"""
+
+
+def test_depth_is_focal_times_baseline_over_disparity():
+    geometry = StereoGeometry(focal=700.0, baseline=0.5, doffs=2.0)
+    disparity = np.array([[8.0, 33.0], [0.0, -2.0]], dtype=np.float32)
+    depth = disparity_to_depth(disparity, geometry)
+    # 700 * 0.5 / 10 = 35; / 35 = 10; / 2 = 175; at -2 + 2 = 0 there is no depth
+    assert depth.dtype == np.float32
+    np.testing.assert_allclose(depth[0], [35.0, 10.0], rtol=1e-6)
+    assert depth[1, 0] == pytest.approx(175.0) and np.isnan(depth[1, 1])
+
+
+def test_depth_of_a_tensor_keeps_its_type():
+    geometry = StereoGeometry(focal=100.0, baseline=2.0)
+    disparity = torch.tensor([4.0, float("nan"), float("inf"), -1.0], dtype=torch.float64)
+    depth = disparity_to_depth(disparity, geometry)
+    assert isinstance(depth, torch.Tensor) and depth.dtype == torch.float64
+    assert depth[0].item() == 50.0 and torch.isnan(depth[1:]).all()
+
+
+@pytest.mark.parametrize("kwargs, match", [
+    (dict(focal=0.0, baseline=1.0), "focal must be a positive number"),
+    (dict(focal=float("nan"), baseline=1.0), "focal must be a positive number"),
+    (dict(focal=500.0, baseline=-0.1), "baseline must be a positive number"),
+    (dict(focal=500.0, baseline=1.0, doffs=float("inf")), "doffs must be a finite number"),
+    (dict(focal=True, baseline=1.0), "focal must be a positive number"),
+])
+def test_geometry_rejects_bad_numbers(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        StereoGeometry(**kwargs)
+
+
+def test_depth_rejects_bad_input():
+    geometry = StereoGeometry(1.0, 1.0)
+    with pytest.raises(ValueError, match="floating array"):
+        disparity_to_depth(np.zeros(3, dtype=np.int32), geometry)
+    with pytest.raises(ValueError, match="floating tensor"):
+        disparity_to_depth(torch.zeros(3, dtype=torch.int64), geometry)
+    with pytest.raises(ValueError, match="numpy array or a tensor"):
+        disparity_to_depth([1.0, 2.0], geometry)
+    with pytest.raises(ValueError, match="StereoGeometry"):
+        disparity_to_depth(np.zeros(3), (1.0, 1.0))
+
+
+def test_geometry_from_a_middlebury_calib(tmp_path):
+    (tmp_path / "calib.txt").write_text(MOTORCYCLE_CALIB)
+    geometry = StereoGeometry.from_calib(tmp_path / "calib.txt")
+    assert geometry == StereoGeometry(3979.911, 193.001, 124.343)
+    (tmp_path / "bad.txt").write_text("cam0=[1 0 0; 0 1 0; 0 0 1]\n")
+    with pytest.raises(io.UnreadableFileError, match="baseline"):
+        StereoGeometry.from_calib(tmp_path / "bad.txt")
+    with pytest.raises(io.UnreadableFileError):
+        StereoGeometry.from_calib(tmp_path / "missing.txt")
+
+
+def test_infer_writes_depth(tmp_path, capsys):
+    left, right = write_pair(tmp_path / "l")
+    code, _, err = run(["infer", str(left), str(right), "-o", str(tmp_path / "disp.npy")] + FAST, capsys)
+    assert code == 0, err
+    code, _, err = run(["infer", str(left), str(right), "-o", str(tmp_path / "depth.npy"), "--focal", "500",
+                        "--baseline", "0.2", "--doffs", "1.5"] + FAST, capsys)
+    assert code == 0, err
+    disparity, depth = io.read_npy(tmp_path / "disp.npy"), io.read_npy(tmp_path / "depth.npy")
+    valid = disparity + 1.5 > 0
+    np.testing.assert_allclose(depth[valid], 100.0 / (disparity[valid] + 1.5), rtol=1e-5)
+    assert np.isnan(depth[~valid]).all()
+
+
+@pytest.mark.parametrize("extra, match", [
+    (["--focal", "500"], "needs --focal and --baseline"),
+    (["--focal", "-5", "--baseline", "1"], "--focal must be a positive number"),
+    (["--calib", "CALIB", "--focal", "5"], "--calib gives the geometry"),
+    (["--calib", "MISSING"], "MISSING"),
+    (["--focal", "5", "--baseline", "1", "-o", "OUT.png"], "depth goes to .pfm or .npy"),
+])
+def test_infer_depth_usage_errors(tmp_path, capsys, extra, match):
+    left, right = write_pair(tmp_path / "l")
+    (tmp_path / "calib.txt").write_text(MOTORCYCLE_CALIB)
+    names = {"CALIB": str(tmp_path / "calib.txt"), "MISSING": str(tmp_path / "MISSING.txt"),
+             "OUT.png": str(tmp_path / "depth.png")}
+    extra = [names.get(a, a) for a in extra]
+    output = [] if "-o" in extra else ["-o", str(tmp_path / "depth.npy")]
+    code, _, err = run(["infer", str(left), str(right)] + output + extra + FAST, capsys)
+    assert code == 2 and match in err, err
+    assert not (tmp_path / "depth.npy").exists() and not (tmp_path / "depth.png").exists()
