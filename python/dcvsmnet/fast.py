@@ -89,6 +89,19 @@ def _fold_into(conv: nn.modules.conv._ConvNd, bn: nn.modules.batchnorm._BatchNor
     conv.bias = nn.Parameter(bias.to(conv.weight.dtype), requires_grad=False)
 
 
+def _replace_children(net: nn.Module, replacement) -> list[nn.Module]:
+    """In place: every module inside `net` for which replacement(module) returns a module (not None) is
+    replaced by it, in its parent; returns the new modules. What each rewrite below is built on."""
+    new = []
+    for parent in list(net.modules()):
+        for name, child in list(parent.named_children()):
+            module = replacement(child)
+            if module is not None:
+                setattr(parent, name, module)
+                new.append(module)
+    return new
+
+
 # ---- CPU: convolution and activation in one oneDNN call -------------------------------------------
 
 def _activation_slope(act: nn.Module | None) -> float | None:
@@ -143,10 +156,12 @@ class _OneDNNConvAct(nn.Module):
 
 def _fuse_conv_activations(net: nn.Module) -> None:
     """In place: every folded ConvBnAct with a plain convolution becomes a `_OneDNNConvAct`."""
-    for parent in list(net.modules()):
-        for name, child in list(parent.named_children()):
-            if isinstance(child, ConvBnAct) and "bn" not in child._modules and not child.conv.transposed:
-                setattr(parent, name, _OneDNNConvAct(child.conv, child._modules.get("act")))
+    def fused(child):
+        if isinstance(child, ConvBnAct) and "bn" not in child._modules and not child.conv.transposed:
+            return _OneDNNConvAct(child.conv, child._modules.get("act"))
+        return None
+
+    _replace_children(net, fused)
 
 
 # ---- elsewhere (CUDA, CPU float64): bias, residual and activation in one pass ----------------------
@@ -181,12 +196,14 @@ class _ConvEpilogue(nn.Module):
 def _fuse_conv_epilogues(net: nn.Module) -> None:
     """In place: every convolution with a bias (folded ConvBnAct, with its activation; or bare) becomes
     a `_ConvEpilogue`."""
-    for parent in list(net.modules()):
-        for name, child in list(parent.named_children()):
-            if isinstance(child, ConvBnAct) and "bn" not in child._modules and child.conv.bias is not None:
-                setattr(parent, name, _ConvEpilogue(child.conv, child._modules.get("act")))
-            elif isinstance(child, nn.modules.conv._ConvNd) and child.bias is not None:
-                setattr(parent, name, _ConvEpilogue(child, None))
+    def fused(child):
+        if isinstance(child, ConvBnAct) and "bn" not in child._modules and child.conv.bias is not None:
+            return _ConvEpilogue(child.conv, child._modules.get("act"))
+        if isinstance(child, nn.modules.conv._ConvNd) and child.bias is not None:
+            return _ConvEpilogue(child, None)
+        return None
+
+    _replace_children(net, fused)
 
 
 # ---- CUDA, 16 bits: the few convolutions that are faster in float32 -------------------------------
@@ -212,15 +229,14 @@ class _InFloat32(nn.Module):
 def _keep_in_float32(net: nn.Module) -> list[_InFloat32]:
     """In place: wraps every 3-D convolution module (folded, fused or bare ConvBnAct) whose input or
     output channel count is not a multiple of 8 in `_InFloat32`; returns the wrappers."""
-    wrapped = []
-    for parent in list(net.modules()):
-        for name, child in list(parent.named_children()):
-            conv = getattr(child, "conv", None)
-            if (isinstance(child, (_ConvEpilogue, ConvBnAct)) and isinstance(conv, nn.modules.conv._ConvNd)
-                    and conv.weight.dim() == 5 and (conv.in_channels % 8 or conv.out_channels % 8)):
-                wrapped.append(_InFloat32(child))
-                setattr(parent, name, wrapped[-1])
-    return wrapped
+    def wrapped(child):
+        conv = getattr(child, "conv", None)
+        if (isinstance(child, (_ConvEpilogue, ConvBnAct)) and isinstance(conv, nn.modules.conv._ConvNd)
+                and conv.weight.dim() == 5 and (conv.in_channels % 8 or conv.out_channels % 8)):
+            return _InFloat32(child)
+        return None
+
+    return _replace_children(net, wrapped)
 
 
 # ---- both: the residual sums inside the convolutions ----------------------------------------------
@@ -245,10 +261,12 @@ def _fuse_residual_sums(net: nn.Module) -> None:
         return (isinstance(conv, _OneDNNConvAct) and conv.act is None
                 or isinstance(conv, _ConvEpilogue) and conv.negative_slope is None)
 
-    for parent in list(net.modules()):
-        for name, child in list(parent.named_children()):
-            if isinstance(child, ResidualBlock) and takes_residual(child.conv2):
-                setattr(parent, name, _FusedResidualBlock(child))
+    def fused(child):
+        if isinstance(child, ResidualBlock) and takes_residual(child.conv2):
+            return _FusedResidualBlock(child)
+        return None
+
+    _replace_children(net, fused)
 
 
 # ---- the fast module ------------------------------------------------------------------------------
