@@ -92,6 +92,19 @@ def _fold_into(conv: nn.modules.conv._ConvNd, bn: nn.modules.batchnorm._BatchNor
     conv.bias = nn.Parameter(bias.to(conv.weight.dtype), requires_grad=False)
 
 
+def _replace_children(net: nn.Module, replacement) -> list[nn.Module]:
+    """In place: every module inside `net` for which replacement(module) returns a module (not None) is
+    replaced by it, in its parent; returns the new modules. What each rewrite below is built on."""
+    new = []
+    for parent in list(net.modules()):
+        for name, child in list(parent.named_children()):
+            module = replacement(child)
+            if module is not None:
+                setattr(parent, name, module)
+                new.append(module)
+    return new
+
+
 # ---- transposed 3-D convolutions with few output channels as plain convolutions ------------------
 
 # One dimension of a transposed convolution with kernel 4, stride 2, padding 1: output 2m + a (phase a)
@@ -167,18 +180,20 @@ def _rewrite_transposed_convolutions(net: nn.Module) -> None:
     `_PhaseShuffle`. cuDNN runs that transposed convolution in slow generic kernels (0.24 ms a call at
     384x1248 on an H200 in float32, and none on tensor cores in bf16), while the plain one has
     8 output channels; the later passes fuse it like any other convolution."""
-    for parent in list(net.modules()):
-        for name, child in list(parent.named_children()):
-            conv = child._modules.get("conv") if isinstance(child, ConvBnAct) else None
-            if (_is_phase_decomposable(conv) and "bn" not in child._modules and conv.weight.dim() == 5
-                    and conv.out_channels % 8):
-                phases = _phase_conv(conv)
-                with torch.device("meta"):  # a container for `phases`: nothing allocated or drawn
-                    plain = ConvBnAct(phases.in_channels, phases.out_channels, 3, dims=3, bn=False, act=None)
-                plain.conv = phases
-                if "act" in child._modules:
-                    plain.act = child.act
-                setattr(parent, name, nn.Sequential(plain, _PhaseShuffle()))
+    def rewritten(child):
+        conv = child._modules.get("conv") if isinstance(child, ConvBnAct) else None
+        if not (_is_phase_decomposable(conv) and "bn" not in child._modules and conv.weight.dim() == 5
+                and conv.out_channels % 8):
+            return None
+        phases = _phase_conv(conv)
+        with torch.device("meta"):  # a container for `phases`: nothing allocated or drawn
+            plain = ConvBnAct(phases.in_channels, phases.out_channels, 3, dims=3, bn=False, act=None)
+        plain.conv = phases
+        if "act" in child._modules:
+            plain.act = child.act
+        return nn.Sequential(plain, _PhaseShuffle())
+
+    _replace_children(net, rewritten)
 
 
 # ---- CPU: convolution and activation in one oneDNN call -------------------------------------------
@@ -235,10 +250,12 @@ class _OneDNNConvAct(nn.Module):
 
 def _fuse_conv_activations(net: nn.Module) -> None:
     """In place: every folded ConvBnAct with a plain convolution becomes a `_OneDNNConvAct`."""
-    for parent in list(net.modules()):
-        for name, child in list(parent.named_children()):
-            if isinstance(child, ConvBnAct) and "bn" not in child._modules and not child.conv.transposed:
-                setattr(parent, name, _OneDNNConvAct(child.conv, child._modules.get("act")))
+    def fused(child):
+        if isinstance(child, ConvBnAct) and "bn" not in child._modules and not child.conv.transposed:
+            return _OneDNNConvAct(child.conv, child._modules.get("act"))
+        return None
+
+    _replace_children(net, fused)
 
 
 # ---- elsewhere (CUDA, CPU float64): bias, residual and activation in one pass ----------------------
@@ -306,24 +323,28 @@ def _fold(x: torch.Tensor) -> torch.Tensor:
 def _fold_depth(net: nn.Module) -> None:
     """In place: every `_ConvEpilogue` 3-D convolution with kernel depth 1 (stride 1, no depth padding)
     becomes a `_DepthFolded`, also inside other wrappers."""
-    for parent in list(net.modules()):
-        for name, child in list(parent.named_children()):
-            c = getattr(child, "conv", None)
-            if (isinstance(child, _ConvEpilogue) and not c.transposed and c.weight.dim() == 5
-                    and c.kernel_size[0] == 1 and c.stride[0] == 1 and isinstance(c.padding, tuple)
-                    and c.padding[0] == 0):
-                setattr(parent, name, _DepthFolded(child))
+    def folded(child):
+        c = getattr(child, "conv", None)
+        if (isinstance(child, _ConvEpilogue) and not c.transposed and c.weight.dim() == 5
+                and c.kernel_size[0] == 1 and c.stride[0] == 1 and isinstance(c.padding, tuple)
+                and c.padding[0] == 0):
+            return _DepthFolded(child)
+        return None
+
+    _replace_children(net, folded)
 
 
 def _fuse_conv_epilogues(net: nn.Module) -> None:
     """In place: every convolution with a bias (folded ConvBnAct, with its activation; or bare) becomes
     a `_ConvEpilogue`."""
-    for parent in list(net.modules()):
-        for name, child in list(parent.named_children()):
-            if isinstance(child, ConvBnAct) and "bn" not in child._modules and child.conv.bias is not None:
-                setattr(parent, name, _ConvEpilogue(child.conv, _activation_slope(child._modules.get("act"))))
-            elif isinstance(child, nn.modules.conv._ConvNd) and child.bias is not None:
-                setattr(parent, name, _ConvEpilogue(child, None))
+    def fused(child):
+        if isinstance(child, ConvBnAct) and "bn" not in child._modules and child.conv.bias is not None:
+            return _ConvEpilogue(child.conv, _activation_slope(child._modules.get("act")))
+        if isinstance(child, nn.modules.conv._ConvNd) and child.bias is not None:
+            return _ConvEpilogue(child, None)
+        return None
+
+    _replace_children(net, fused)
 
 
 # ---- CUDA, 16 bits: the few convolutions that are faster in float32 -------------------------------
@@ -351,15 +372,14 @@ class _InFloat32(nn.Module):
 def _keep_in_float32(net: nn.Module) -> list[_InFloat32]:
     """In place: wraps every 3-D convolution module (folded, fused or bare ConvBnAct) whose input or
     output channel count is not a multiple of 8 in `_InFloat32`; returns the wrappers."""
-    wrapped = []
-    for parent in list(net.modules()):
-        for name, child in list(parent.named_children()):
-            conv = getattr(child, "conv", None)
-            if (isinstance(child, (_ConvEpilogue, ConvBnAct)) and isinstance(conv, nn.modules.conv._ConvNd)
-                    and conv.weight.dim() == 5 and (conv.in_channels % 8 or conv.out_channels % 8)):
-                wrapped.append(_InFloat32(child))
-                setattr(parent, name, wrapped[-1])
-    return wrapped
+    def wrapped(child):
+        conv = getattr(child, "conv", None)
+        if (isinstance(child, (_ConvEpilogue, ConvBnAct)) and isinstance(conv, nn.modules.conv._ConvNd)
+                and conv.weight.dim() == 5 and (conv.in_channels % 8 or conv.out_channels % 8)):
+            return _InFloat32(child)
+        return None
+
+    return _replace_children(net, wrapped)
 
 
 class _PaddedInput(nn.Module):
@@ -382,17 +402,19 @@ def _pad_input_channels(net: nn.Module) -> None:
     """In place: every 3-D convolution module (folded, fused or bare ConvBnAct) with an input channel
     count that is not a multiple of 8 and an output channel count that is becomes a `_PaddedInput`
     (the branches' stems: 20 -> 8 and 1 -> 8)."""
-    for parent in list(net.modules()):
-        for name, child in list(parent.named_children()):
-            conv = getattr(child, "conv", None)
-            if (isinstance(child, (_ConvEpilogue, ConvBnAct)) and isinstance(conv, nn.modules.conv._ConvNd)
-                    and not conv.transposed and conv.weight.dim() == 5 and conv.groups == 1
-                    and conv.in_channels % 8 and not conv.out_channels % 8):
-                channels = -(-conv.in_channels // 8) * 8
-                weight = conv.weight.new_zeros(conv.out_channels, channels, *conv.weight.shape[2:])
-                weight[:, :conv.in_channels] = conv.weight
-                conv.weight, conv.in_channels = nn.Parameter(weight, requires_grad=False), channels
-                setattr(parent, name, _PaddedInput(child, channels))
+    def padded(child):
+        conv = getattr(child, "conv", None)
+        if not (isinstance(child, (_ConvEpilogue, ConvBnAct)) and isinstance(conv, nn.modules.conv._ConvNd)
+                and not conv.transposed and conv.weight.dim() == 5 and conv.groups == 1
+                and conv.in_channels % 8 and not conv.out_channels % 8):
+            return None
+        channels = -(-conv.in_channels // 8) * 8
+        weight = conv.weight.new_zeros(conv.out_channels, channels, *conv.weight.shape[2:])
+        weight[:, :conv.in_channels] = conv.weight
+        conv.weight, conv.in_channels = nn.Parameter(weight, requires_grad=False), channels
+        return _PaddedInput(child, channels)
+
+    _replace_children(net, padded)
 
 
 # ---- both: the residual sums inside the convolutions ----------------------------------------------
@@ -417,10 +439,12 @@ def _fuse_residual_sums(net: nn.Module) -> None:
         return (isinstance(conv, _OneDNNConvAct) and conv.act is None
                 or isinstance(conv, _ConvEpilogue) and conv.negative_slope is None)
 
-    for parent in list(net.modules()):
-        for name, child in list(parent.named_children()):
-            if isinstance(child, ResidualBlock) and takes_residual(child.conv2):
-                setattr(parent, name, _FusedResidualBlock(child))
+    def fused(child):
+        if isinstance(child, ResidualBlock) and takes_residual(child.conv2):
+            return _FusedResidualBlock(child)
+        return None
+
+    _replace_children(net, fused)
 
 
 # ---- the fast module ------------------------------------------------------------------------------
