@@ -6,6 +6,8 @@
 #   INIT=python/dcvsmnet/weights/dcvsmnet_procedural.pt ...            (a new run from the shipped weights;
 #                                                                      resumed calls need INIT too; LR=5e-4 ...
 #                                                                      sets the initial learning rate)
+#   ARGS="--epoch-size 320" ...                                          (a first call with its choices given:
+#                                                                      no benchmarks, more time to train)
 #
 # The first call builds the extension, times a training step with a new procedural batch each step
 # (fp32 and bf16, default and channels-last layouts, benchmarks/bench_train.py) and the generator
@@ -41,7 +43,10 @@ if ! "$PY" -c "import dcvsm_ext, sys; sys.exit(0 if dcvsm_ext.has_cuda() else 1)
   echo "built in ${SECONDS}s"
 fi
 
-if [ -z "${RESUME:-}" ]; then
+if [ -z "${RESUME:-}" ] && [ -n "${ARGS:-}" ]; then
+  echo "$ARGS" >"$RUN/args.txt"
+  [ -n "${LR:-}" ] && echo "--lr $LR" >>"$RUN/args.txt"
+elif [ -z "${RESUME:-}" ]; then
   SECONDS=0
   timeout -k 10 200 "$PY" -m pytest -q -p no:cacheprovider benchmarks/bench_train.py benchmarks/bench_procedural.py \
     -k "(cuda or train) and not fixed" \
