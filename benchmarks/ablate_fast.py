@@ -28,11 +28,9 @@ from latency_vs_resolution import median_ms  # beside this file
 
 REWRITES = {  # name of the function in dcvsmnet.fast -> its no-op
     "_rewrite_transposed_convolutions": lambda net: None,
-    "_pad_input_channels": lambda net: None,
     "_keep_in_float32": lambda net: [],
-    "_fold_depth": lambda net: None,
 }
-LOW_PRECISION_ONLY = {"_pad_input_channels", "_keep_in_float32"}
+LOW_PRECISION_ONLY = {"_keep_in_float32"}
 DTYPES = {"fp32": torch.float32, "bf16": torch.bfloat16}
 
 

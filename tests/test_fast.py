@@ -21,11 +21,10 @@ import dcvsmnet
 from dcvsmnet import VARIANTS, DCVSMNet
 from dcvsmnet.blocks import Conv3d, ConvBnAct, ResidualBlock
 from dcvsmnet.evaluate import _as_predictor
-from dcvsmnet.fast import (FastDCVSMNet, _activation_slope, _ConvEpilogue, _DepthFolded, _fold_depth,
-                           _FusedResidualBlock, _InFloat32, _OneDNNConvAct, _PaddedInput, _PhaseShuffle,
-                           _fuse_conv_epilogues, _is_phase_decomposable, _keep_in_float32, _pad_input_channels,
-                           _phase_conv, _rewrite_transposed_convolutions, _transform, fold_batchnorm,
-                           optimize_for_inference)
+from dcvsmnet.fast import (FastDCVSMNet, _activation_slope, _ConvEpilogue, _FusedResidualBlock, _InFloat32,
+                           _OneDNNConvAct, _PhaseShuffle, _fuse_conv_epilogues, _is_phase_decomposable,
+                           _keep_in_float32, _phase_conv, _rewrite_transposed_convolutions, _transform,
+                           fold_batchnorm, optimize_for_inference)
 
 from conftest import devices
 from test_model import _images, _randomize_batchnorm, requires_ext
@@ -178,75 +177,6 @@ def test_optimize_leaves_the_random_number_generator_alone(small_model):
     assert torch.equal(torch.get_rng_state(), state)
 
 
-def test_padded_input_is_zero_beyond_the_input():
-    """The appended channels are zeros (not whatever the allocator returns), in the input's layout."""
-    seen = []
-
-    class Record(nn.Module):
-        def forward(self, x):
-            seen.append(x)
-            return x
-
-    x = torch.randn(1, 3, 2, 4, 5).contiguous(memory_format=torch.channels_last_3d)
-    padded = _PaddedInput(Record(), 8)(x)
-    assert seen[0] is padded and padded.shape == (1, 8, 2, 4, 5)
-    assert torch.equal(padded[:, :3], x) and not padded[:, 3:].any()
-    assert padded.is_contiguous(memory_format=torch.channels_last_3d)
-
-
-def test_padded_input_channels_change_nothing():
-    """The stems' input channels padded with zeros (what the CUDA bf16/fp16 path does): in float64 the
-    network's disparity is the same, and only the 20- and 1-channel stems are padded (to 24 and 8)."""
-    model = _model(seed=7).double()
-    left, right = (t.double() for t in _images(1, 64, 128, seed=8))
-    padded = fold_batchnorm(copy.deepcopy(model))
-    _pad_input_channels(padded)
-    wrappers = [m for m in padded.modules() if isinstance(m, _PaddedInput)]
-    assert sorted((m.module.conv.in_channels, m.channels) for m in wrappers) == [(8, 8), (24, 24)]
-    original = {24: 20, 8: 1}
-    assert all(not m.module.conv.weight[:, original[m.channels]:].any() for m in wrappers)
-    torch.testing.assert_close(_eager(padded, left, right), _eager(model, left, right), rtol=0, atol=1e-9)
-
-
-def test_depth_one_convolutions_run_as_2d_ones():
-    """The 1 x kh x kw 3-D convolutions as 2-D ones over the depth-folded view (what the CUDA path
-    does): in float64 the network's disparity is the same; a channels-last input stays a view."""
-    model = _model(seed=9).double()
-    left, right = (t.double() for t in _images(1, 64, 128, seed=10))
-    folded = fold_batchnorm(copy.deepcopy(model))
-    _fuse_conv_epilogues(folded)
-    _fold_depth(folded)
-    depth_one = [m for m in model.modules() if isinstance(m, ConvBnAct) and m.conv.weight.dim() == 5
-                 and m.conv.kernel_size[0] == 1]  # the 1x5x5 aggregations, the couplings' 1x3x3, the 1x1x1 merges
-    assert len(depth_one) > 5 and sum(isinstance(m, _DepthFolded) for m in folded.modules()) == len(depth_one)
-    torch.testing.assert_close(_eager(folded, left, right), _eager(model, left, right), rtol=0, atol=1e-9)
-    module = next(m for m in folded.modules() if isinstance(m, _DepthFolded))
-    x = torch.randn(2, module.folded.conv.in_channels, 3, 6, 7, dtype=torch.float64)
-    x_last = x.contiguous(memory_format=torch.channels_last_3d)
-    seen = []
-    hook = module.folded.register_forward_pre_hook(lambda m, args: seen.append(args[0].data_ptr()))
-    y = module(x_last)
-    hook.remove()
-    assert seen == [x_last.data_ptr()] and y.is_contiguous(memory_format=torch.channels_last_3d)
-    torch.testing.assert_close(y, module(x), rtol=0, atol=1e-12)
-
-
-def test_depth_folded_takes_a_residual_as_the_3d_epilogue_does():
-    torch.manual_seed(5)
-    three_d = _ConvEpilogue(nn.Conv3d(4, 6, (1, 3, 3), padding=(0, 1, 1), bias=True).double(), None)
-    x = torch.randn(2, 4, 3, 5, 6, dtype=torch.float64)
-    residual = torch.randn(2, 6, 3, 5, 6, dtype=torch.float64)
-    torch.testing.assert_close(_DepthFolded(three_d)(x, residual), three_d(x, residual), rtol=0, atol=1e-12)
-
-
-@pytest.mark.parametrize("kwargs", [dict(kernel_size=(3, 1, 1)), dict(kernel_size=(1, 3, 3), stride=(2, 1, 1)),
-                                    dict(kernel_size=(1, 3, 3), padding=(1, 1, 1))])
-def test_convolutions_reaching_along_depth_are_not_folded(kwargs):
-    net = nn.Sequential(_ConvEpilogue(nn.Conv3d(4, 4, bias=True, **kwargs), None))
-    _fold_depth(net)
-    assert isinstance(net[0], _ConvEpilogue)
-
-
 def test_odd_channel_3d_convolutions_stay_in_float32():
     """What the CUDA bf16/fp16 path keeps in float32 (run here on the CPU): the 3-D convolutions with a
     channel count that is not a multiple of 8, each computing in float32 with autocast off."""
@@ -285,17 +215,29 @@ def test_fast_float64_matches_eager(variant, size):
 
 @pytest.mark.parametrize("variant", ["gwc_and_norm_correlation", "gwc_subtract_and_concat"])
 def test_the_cuda_rewrites_compose(variant):
-    """The sequence of rewrites the CUDA path applies (epilogues, phase convolutions, depth-folded 2-D
-    convolutions, channels-last), run here on the CPU in float64: the eager network's disparity to ~1e-12."""
+    """The sequence of rewrites the CUDA path applies (epilogues, phase convolutions, channels-last),
+    run here on the CPU in float64: the eager network's disparity to ~1e-12."""
     model = _model(seed=12, variant=variant).double()
     left, right = (t.double() for t in _images(1, 64, 128, seed=13))
     net = copy.deepcopy(model)
     _transform(net, "cuda", torch.float64, channels_last=True)
-    assert any(isinstance(m, _DepthFolded) for m in net.modules())
     assert any(isinstance(m, _PhaseShuffle) for m in net.modules())
     assert not any(isinstance(m, _OneDNNConvAct) for m in net.modules())
     left, right = (t.contiguous(memory_format=torch.channels_last) for t in (left, right))
     torch.testing.assert_close(_eager(net, left, right), _eager(model, left, right), rtol=0, atol=1e-9)
+
+
+def test_the_cuda_bfloat16_rewrites_keep_three_convolutions_in_float32():
+    """The module tree the CUDA bf16 path builds (built here on the CPU, not run): the transposed
+    16 -> 1 convolutions are plain phase ones by then, so only the two stems (20 -> 8, 1 -> 8) and the
+    1 -> 1 cost aggregation are left in float32, with float32 weights; everything else is bfloat16."""
+    net = copy.deepcopy(_model(seed=14))
+    _transform(net, "cuda", torch.bfloat16, channels_last=True)
+    kept = [m for m in net.modules() if isinstance(m, _InFloat32)]
+    assert sorted((m.module.conv.in_channels, m.module.conv.out_channels) for m in kept) == [(1, 1), (1, 8), (20, 8)]
+    in_float32 = {id(p) for m in kept for p in m.parameters()}
+    assert all(p.dtype == torch.float32 for m in kept for p in m.parameters())
+    assert all(p.dtype == torch.bfloat16 for p in net.parameters() if id(p) not in in_float32)
 
 
 def test_fast_float32_matches_eager():
@@ -505,12 +447,7 @@ def test_cuda_low_precision_and_predict(device, dtype):
     left, right = (t.to(device) for t in _images(1, 64, 128, seed=25))
     truth = _eager(copy.deepcopy(model).double(), left.double(), right.double())
     fast = optimize_for_inference(model, dtype=dtype)
-    # The stems run padded to 8 and 24 input channels, only the 1 -> 1 cost aggregation in float32
-    # (as a 2-D convolution, like every 1 x kh x kw one with a bias).
-    assert sorted(m.channels for m in fast.net.modules() if isinstance(m, _PaddedInput)) == [8, 24]
-    assert [type(m.module) for m in fast.net.modules() if isinstance(m, _InFloat32)] == [_DepthFolded]
-    assert not any(isinstance(m, _ConvEpilogue) and m.conv.weight.dim() == 5 and m.conv.kernel_size[0] == 1
-                   for m in fast.net.modules())
+    assert len([m for m in fast.net.modules() if isinstance(m, _InFloat32)]) == 3  # see the CPU test below
     out = fast(left, right)
     assert out.dtype == torch.float32 and fast.graph_shapes == [(1, 3, 64, 128)]
     error = (out.double() - truth).abs()

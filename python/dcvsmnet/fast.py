@@ -10,11 +10,10 @@ What it changes, in a deep copy (the model passed in is left as it is):
   (launch overhead gone); each convolution's bias, activation and residual sum in one pass
   (`dcvsm_ext.conv_epilogue`); CPU: every convolution on oneDNN (`DCVSMNet.use_onednn`), with its bias
   and activation applied inside the oneDNN call;
-- each hourglass's 16 -> 1 transposed convolution as an equivalent plain one (`_phase_conv`); on CUDA
-  the 1 x kh x kw 3-D convolutions as 2-D ones (`_DepthFolded`);
+- each hourglass's 16 -> 1 transposed convolution as an equivalent plain one (`_phase_conv`);
 - optionally bfloat16 (CUDA and CPU with AMX / avx512-bf16) or float16 (CUDA) convolutions under
-  autocast, with the top-k regression and the upsampling kept in float32; on CUDA the stems' inputs
-  padded to a multiple of 8 channels and the remaining odd-channel 3-D convolution in float32.
+  autocast, with the top-k regression and the upsampling kept in float32; on CUDA the odd-channel
+  3-D convolutions in float32 too.
 
 In float32 it computes the eager network's disparity up to float32 rounding; in float64 to ~1e-12.
 Rounding can still flip a top-2 choice where two costs are nearly equal (random weights have many
@@ -287,53 +286,6 @@ class _ConvEpilogue(nn.Module):
         return dcvsm_ext.conv_epilogue(y, c.bias.to(y.dtype), residual, self.negative_slope)
 
 
-class _DepthFolded(nn.Module):
-    """A 3-D convolution with a 1 x kh x kw kernel (no reach along the disparity axis), as a
-    `_ConvEpilogue`, run as the 2-D convolution it is on the view [B * D, C, H, W] of its channels-last
-    input (another layout is copied to it): cuDNN's 2-D kernels for few channels are more varied than
-    its 3-D ones (the 8 -> 8 1x5x5 aggregation took 0.3 ms a call at 384x1248 in bf16 on an H200, for
-    about 45 MB of traffic).
-
-    x: Tensor[B, C_in, D, H, W] -> Tensor[B, C_out, D, H', W'] (channels-last for channels-last x)
-    """
-
-    def __init__(self, module: _ConvEpilogue) -> None:
-        super().__init__()
-        c = module.conv
-        plain = torch.nn.utils.skip_init(nn.Conv2d, c.in_channels, c.out_channels, c.kernel_size[1:], c.stride[1:],
-                                         c.padding[1:], c.dilation[1:], c.groups, device=c.weight.device,
-                                         dtype=c.weight.dtype)
-        with torch.no_grad():
-            plain.weight.copy_(c.weight[:, :, 0])
-            plain.bias.copy_(c.bias)
-        self.folded = _ConvEpilogue(plain.requires_grad_(False), module.negative_slope)
-
-    def forward(self, x: torch.Tensor, residual: torch.Tensor | None = None) -> torch.Tensor:
-        d = x.shape[2]
-        y = self.folded(_fold(x), None if residual is None else _fold(residual))
-        return y.view(x.shape[0], d, *y.shape[1:]).permute(0, 2, 1, 3, 4)
-
-
-def _fold(x: torch.Tensor) -> torch.Tensor:
-    """Tensor[B, C, D, H, W] -> Tensor[B * D, C, H, W]: a view if x is channels_last_3d."""
-    b, c, d, h, w = x.shape
-    return x.permute(0, 2, 1, 3, 4).reshape(b * d, c, h, w)
-
-
-def _fold_depth(net: nn.Module) -> None:
-    """In place: every `_ConvEpilogue` 3-D convolution with kernel depth 1 (stride 1, no depth padding)
-    becomes a `_DepthFolded`, also inside other wrappers."""
-    def folded(child):
-        c = getattr(child, "conv", None)
-        if (isinstance(child, _ConvEpilogue) and not c.transposed and c.weight.dim() == 5
-                and c.kernel_size[0] == 1 and c.stride[0] == 1 and isinstance(c.padding, tuple)
-                and c.padding[0] == 0):
-            return _DepthFolded(child)
-        return None
-
-    _replace_children(net, folded)
-
-
 def _fuse_conv_epilogues(net: nn.Module) -> None:
     """In place: every convolution with a bias (folded ConvBnAct, with its activation; or bare) becomes
     a `_ConvEpilogue`."""
@@ -356,8 +308,10 @@ class _InFloat32(nn.Module):
     no tensor-core kernel in cuDNN and fall to slow generic ones (the 16 -> 1 transposed convolution
     of each hourglass and the 1- and 20-channel stems: 1.7 ms of a bf16 forward at 384x1248 on an
     H200, against about 0.7 ms for the same layers in float32 with TF32; benchmarks/profile_fast.py).
-    `_rewrite_transposed_convolutions` and `_pad_input_channels` run first and remove the transposed
-    ones and the stems from that list: what is left is the 1 -> 1 cost aggregation.
+    `_rewrite_transposed_convolutions` runs first and removes the transposed ones from that list:
+    what is left is the two stems and the 1 -> 1 cost aggregation. (Padding the stems' inputs to 24
+    and 8 channels so that they run in bf16 was slower: 1.03 against 0.67 ms on an H100,
+    benchmarks/ablate_fast.py.)
     """
 
     def __init__(self, module: nn.Module) -> None:
@@ -380,41 +334,6 @@ def _keep_in_float32(net: nn.Module) -> list[_InFloat32]:
         return None
 
     return _replace_children(net, wrapped)
-
-
-class _PaddedInput(nn.Module):
-    """`module` (a convolution, fused or not) given its input with zero channels appended up to
-    `channels`; its weight was padded with zero input channels to match. Under bfloat16/float16 a
-    3-D convolution with 1 or 20 input channels has no tensor-core kernel in cuDNN; with 8 or 24 it has."""
-
-    def __init__(self, module: nn.Module, channels: int) -> None:
-        super().__init__()
-        self.module, self.channels = module, channels
-
-    def forward(self, x: torch.Tensor, *args, **kwargs) -> torch.Tensor:
-        # One pass; F.pad keeps a channels_last_3d layout.
-        padded = F.pad(x, (0, 0) * (x.dim() - 2) + (0, self.channels - x.shape[1]))
-        return self.module(padded, *args, **kwargs)
-
-
-@torch.no_grad()
-def _pad_input_channels(net: nn.Module) -> None:
-    """In place: every 3-D convolution module (folded, fused or bare ConvBnAct) with an input channel
-    count that is not a multiple of 8 and an output channel count that is becomes a `_PaddedInput`
-    (the branches' stems: 20 -> 8 and 1 -> 8)."""
-    def padded(child):
-        conv = getattr(child, "conv", None)
-        if not (isinstance(child, (_ConvEpilogue, ConvBnAct)) and isinstance(conv, nn.modules.conv._ConvNd)
-                and not conv.transposed and conv.weight.dim() == 5 and conv.groups == 1
-                and conv.in_channels % 8 and not conv.out_channels % 8):
-            return None
-        channels = -(-conv.in_channels // 8) * 8
-        weight = conv.weight.new_zeros(conv.out_channels, channels, *conv.weight.shape[2:])
-        weight[:, :conv.in_channels] = conv.weight
-        conv.weight, conv.in_channels = nn.Parameter(weight, requires_grad=False), channels
-        return _PaddedInput(child, channels)
-
-    _replace_children(net, padded)
 
 
 # ---- both: the residual sums inside the convolutions ----------------------------------------------
@@ -603,16 +522,12 @@ def _transform(net: DCVSMNet, target: str, dtype: torch.dtype, channels_last: bo
         _fuse_conv_epilogues(net)
     _fuse_residual_sums(net)
     cuda_16_bits = target == "cuda" and dtype in _LOW_PRECISION
-    if cuda_16_bits:
-        _pad_input_channels(net)
     in_float32 = _keep_in_float32(net) if cuda_16_bits else []
     float32_weights = [[p.data.float() for p in m.parameters()] for m in in_float32]
     net.to(dtype)  # bfloat16/float16 weights too: autocast then casts only activations that enter as float32
     for m, weights in zip(in_float32, float32_weights):
         for p, weight in zip(m.parameters(), weights):
             p.data = weight
-    if target == "cuda" and channels_last:
-        _fold_depth(net)  # after the float32 weights are restored: it copies the weights it folds
     for m in net.modules():
         if isinstance(m, (nn.LeakyReLU, nn.ReLU)):
             m.inplace = True  # each activation follows a convolution whose output nothing else reads
