@@ -447,7 +447,8 @@ def test_cuda_low_precision_and_predict(device, dtype):
     left, right = (t.to(device) for t in _images(1, 64, 128, seed=25))
     truth = _eager(copy.deepcopy(model).double(), left.double(), right.double())
     fast = optimize_for_inference(model, dtype=dtype)
-    assert len([m for m in fast.net.modules() if isinstance(m, _InFloat32)]) == 3  # see the CPU test below
+    # the two stems and the 1 -> 1 aggregation (test_the_cuda_bfloat16_rewrites_keep_three_convolutions_in_float32)
+    assert len([m for m in fast.net.modules() if isinstance(m, _InFloat32)]) == 3
     out = fast(left, right)
     assert out.dtype == torch.float32 and fast.graph_shapes == [(1, 3, 64, 128)]
     error = (out.double() - truth).abs()

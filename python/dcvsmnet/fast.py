@@ -311,7 +311,7 @@ class _InFloat32(nn.Module):
     `_rewrite_transposed_convolutions` runs first and removes the transposed ones from that list:
     what is left is the two stems and the 1 -> 1 cost aggregation. (Padding the stems' inputs to 24
     and 8 channels so that they run in bf16 was slower: 1.03 against 0.67 ms on an H100,
-    benchmarks/ablate_fast.py.)
+    benchmarks/profile_fast.py.)
     """
 
     def __init__(self, module: nn.Module) -> None:
