@@ -12,7 +12,9 @@
 # The first call builds the extension, times a training step with a new procedural batch each step
 # (fp32 and bf16, default and channels-last layouts, benchmarks/bench_train.py) and the generator
 # (benchmarks/bench_procedural.py), picks the precision and layout with the most steps per second
-# (channels-last if it is 5 % faster, bf16 if it is 1.25x faster) and sizes the paper's 60-epoch schedule to the steps that PLANNED_MINUTES
+# (channels-last if it is 5 % faster, bf16 if it is 1.25x faster; with COMPILE_BENCH=1 --compile too, if
+# a call of MINUTES then trains 5 % more steps, its compilation counted) and sizes the paper's 60-epoch
+# schedule to the steps that PLANNED_MINUTES
 # (total over all calls) of training allow at the measured speed. Those choices are kept in
 # runs/pretrain/args.txt so that a resumed call trains the same run. A resumed call finds the run in
 # runs/pretrain (kept on a warm machine) or rebuilds it from the parts in transfer/ (the previous
@@ -48,20 +50,24 @@ if [ -z "${RESUME:-}" ] && [ -n "${ARGS:-}" ]; then
   [ -n "${LR:-}" ] && echo "--lr $LR" >>"$RUN/args.txt"
 elif [ -z "${RESUME:-}" ]; then
   SECONDS=0
-  timeout -k 10 200 "$PY" -m pytest -q -p no:cacheprovider benchmarks/bench_train.py benchmarks/bench_procedural.py \
-    -k "(cuda or train) and not fixed" \
+  # COMPILE_BENCH=1 also times --compile (fp32; its compilation takes minutes, so the stage may take 400 s).
+  timeout -k 10 $(( ${COMPILE_BENCH:-0} ? 400 : 200 )) "$PY" -m pytest -q -p no:cacheprovider \
+    benchmarks/bench_train.py benchmarks/bench_procedural.py \
+    -k "(cuda or train) and not fixed$([ "${COMPILE_BENCH:-0}" = 1 ] || echo ' and not compiled')" \
     --benchmark-json="$OUT/bench_train.json" >"$OUT/bench_train.log" 2>&1
   tail -3 "$OUT/bench_train.log"
   echo "benchmarks in ${SECONDS}s"
-  "$PY" - "$OUT/bench_train.json" "$PLANNED_MINUTES" >"$RUN/args.txt" <<'EOF'
+  "$PY" - "$OUT/bench_train.json" "$PLANNED_MINUTES" "$MINUTES" >"$RUN/args.txt" <<'EOF'
 import json, sys
 try:
     runs = json.load(open(sys.argv[1]))["benchmarks"]
 except Exception as exc:
     print(f"no training timings ({exc!r})", file=sys.stderr)
     runs = []
-speed = {(b["extra_info"]["precision"], b["extra_info"]["layout"]): b["extra_info"]["steps_per_s"]
-         for b in runs if b["extra_info"].get("data") == "procedural" and "layout" in b["extra_info"]}
+measured = [b["extra_info"] for b in runs
+            if b["extra_info"].get("data") == "procedural" and "layout" in b["extra_info"]]
+speed = {(e["precision"], e["layout"]): e["steps_per_s"] for e in measured if e.get("mode", "eager") == "eager"}
+compiled = {e["layout"]: (e["steps_per_s"], e["first_step_s"]) for e in measured if e.get("mode") == "compiled"}
 # A case not measured is taken as no faster than its plain twin; nothing measured: the 5 steps/s of an H100.
 speed.setdefault(("fp32", "nchw"), 5.0)
 speed.setdefault(("bf16", "nchw"), speed["fp32", "nchw"])
@@ -72,11 +78,18 @@ def layout(precision):
     return "channels_last" if speed[precision, "channels_last"] >= 1.05 * speed[precision, "nchw"] else "nchw"
 fp32, bf16 = ("fp32", layout("fp32")), ("bf16", layout("bf16"))
 choice = bf16 if speed[bf16] >= 1.25 * speed[fp32] else fp32
-steps = int(float(sys.argv[2]) * 60 * speed[choice])
+# --compile (fp32 only) compiles again in every call (a new process): taken when a call of MINUTES
+# then trains 5 % more steps.
+call_s, steps_per_s, compile_flag = float(sys.argv[3]) * 60, speed[choice], ""
+if choice[0] == "fp32" and compiled:
+    name, (fast, first_s) = max(compiled.items(), key=lambda kv: kv[1][0] * (call_s - kv[1][1]))
+    if fast * (call_s - first_s) >= 1.05 * speed[choice] * call_s:
+        choice, steps_per_s, compile_flag = ("fp32", name), fast * (1 - first_s / call_s), "--compile "
+steps = int(float(sys.argv[2]) * 60 * steps_per_s)
 epoch_size = max(8, steps * 8 // 60 // 8 * 8)  # 60 epochs of batch-8 steps
 print(("--bf16 " if choice[0] == "bf16" else "") + ("--channels-last " if choice[1] == "channels_last" else "")
-      + f"--epoch-size {epoch_size}")
-print(f"speed {speed} -> {choice}, {steps} steps planned", file=sys.stderr)
+      + compile_flag + f"--epoch-size {epoch_size}")
+print(f"speed {speed}, compiled {compiled} -> {choice} {compile_flag}, {steps} steps planned", file=sys.stderr)
 EOF
   [ -n "${LR:-}" ] && echo "--lr $LR" >>"$RUN/args.txt"  # e.g. a lower start when continuing from INIT
   cp "$RUN/args.txt" "$OUT/args.txt"

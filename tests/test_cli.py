@@ -1,6 +1,7 @@
 """The `dcvsm` command: help, demo, infer on files and folders, and one-line errors with exit status 2
 (eval and bench: tests/test_eval.py)."""
 
+import importlib
 import pathlib
 import subprocess
 import sys
@@ -51,7 +52,8 @@ def test_help(argv, capsys):
     ("export", ["--onnx", "--height", "--width", "--batch", "--opset", "--overwrite", "--checkpoint",
                 "multiples of 32"]),
     ("train", ["--dataset", "--root", "--output-dir", "--epochs", "--lr", "--milestones", "--batch-size", "--crop",
-               "--bf16", "--clip-grad", "--checkpoint-every", "--resume", "--init", "torchrun"]),
+               "--bf16", "--channels-last", "--compile", "--clip-grad", "--checkpoint-every", "--resume", "--init",
+               "torchrun"]),
 ])
 def test_subcommand_help(command, options, capsys):
     with pytest.raises(SystemExit) as exit_info:
@@ -61,6 +63,17 @@ def test_subcommand_help(command, options, capsys):
     assert out.startswith(f"usage: dcvsm {command}")
     for option in options:
         assert option in out, option
+
+
+def test_train_options_reach_the_run_configuration(tmp_path, monkeypatch):
+    training = importlib.import_module("dcvsmnet.train")  # the module (dcvsmnet.train is also a function)
+    seen = []
+    monkeypatch.setattr(training, "train", lambda config: seen.append(config) or {"step": 0, "epoch": 0})
+    argv = ["train", "--dataset", "procedural", "--output-dir", str(tmp_path), "--device", "cpu"]
+    assert main(argv) == 0 and main(argv + ["--bf16", "--channels-last", "--compile"]) == 0
+    plain, chosen = seen
+    assert (plain.bf16, plain.channels_last, plain.compile) == (False, False, False)
+    assert (chosen.bf16, chosen.channels_last, chosen.compile) == (True, True, True)
 
 
 def test_module_entry_point_runs_and_reports_errors_in_one_line(tmp_path):

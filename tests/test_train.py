@@ -261,6 +261,64 @@ def test_channels_last_runs_3d_layers_in_ndhwc(tmp_path, device):
         torch.backends.cudnn.allow_tf32 = tf32
 
 
+def _first_step(tmp_path, **config):
+    """The loss and gradients of a run's first step (the same initial weights and batch in every run)."""
+    trainer = Trainer(TrainConfig("procedural", str(tmp_path), **{**TINY, **config}))
+    loss = trainer.train_step(next(trainer.batches()))
+    return trainer, loss, [p.grad.cpu() for p in trainer.model.parameters()]
+
+
+def test_compile_captures_the_whole_training_step_and_gives_the_eager_gradients(tmp_path, monkeypatch):
+    """--compile: the network with the fused ops (their fake and autograd registrations) is captured as
+    one graph (fullgraph: a graph break fails), forward and backward, and gives the eager step's loss and
+    gradients. Captured with the aot_eager backend, which runs the captured graphs with the same kernels
+    (inductor would compile for about 3 minutes on a 2-core CPU; the CUDA test below uses it)."""
+    compiled = []
+    real_compile = torch.compile
+
+    def capture(model, **kwargs):
+        compiled.append(model)
+        return real_compile(model, backend="aot_eager", fullgraph=True, **kwargs)
+
+    _, loss, grads = _first_step(tmp_path / "eager")
+    monkeypatch.setattr(torch, "compile", capture)
+    trainer, loss_compiled, grads_compiled = _first_step(tmp_path / "compiled", compile=True)
+    assert compiled == [trainer.model] and trainer.net is not trainer.model
+    assert loss_compiled == pytest.approx(loss, rel=1e-6)
+    for a, b in zip(grads_compiled, grads):
+        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6 * b.abs().max().item())
+
+
+def test_a_run_may_switch_compile_on_when_it_resumes(tmp_path, monkeypatch):
+    """compile changes how the step runs, not the run: it is not among the fields a resumed run must share,
+    and the state keeps the plain model's parameter names."""
+    real_compile = torch.compile
+    monkeypatch.setattr(torch, "compile", lambda model, **kw: real_compile(model, backend="aot_eager", **kw))
+    config = dict(max_steps=1, checkpoint_every=1, **TINY)
+    train(TrainConfig("procedural", str(tmp_path), **config))
+    train(TrainConfig("procedural", str(tmp_path), resume=True, compile=True, **{**config, "max_steps": 2}))
+    state = torch.load(tmp_path / STATE_FILE, weights_only=False)
+    assert state["step"] == 2 and not any(k.startswith("_orig_mod") for k in state["model"])
+
+
+@pytest.mark.parametrize("device", devices()[1:])  # CUDA only
+def test_cuda_compiled_training_steps(tmp_path, device):
+    """--compile on the GPU with inductor: the first step's loss is the eager one's (TF32 off; inductor
+    reorders float32 sums, so at this random network's near-ties of the top-2 choice the gradients may
+    differ by several per cent, as they do between layouts), and a few steps train."""
+    tf32 = torch.backends.cudnn.allow_tf32
+    torch.backends.cudnn.allow_tf32 = False
+    try:
+        _, loss, _ = _first_step(tmp_path / "eager", device=device)
+        trainer, loss_compiled, _ = _first_step(tmp_path / "compiled", device=device, compile=True)
+        assert loss_compiled == pytest.approx(loss, rel=1e-4)
+        batch = next(trainer.batches())
+        losses = [trainer.train_step(batch) for _ in range(5)]
+        assert np.isfinite(losses).all() and losses[-1] < losses[0], losses
+    finally:
+        torch.backends.cudnn.allow_tf32 = tf32
+
+
 @pytest.mark.parametrize("device", devices())
 def test_batches_made_ahead_are_the_batches_made_in_line(tmp_path, device):
     """`Trainer.batches` makes the next procedural batch in a background thread (on CUDA on its own

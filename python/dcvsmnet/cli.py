@@ -438,7 +438,7 @@ def train_command(args) -> int:
         batch_size=args.batch_size, crop=args.crop, epoch_size=args.epoch_size, val_size=args.val_size,
         val_crop=args.val_crop, val_every=args.val_every, checkpoint_every=args.checkpoint_every,
         log_every=args.log_every, max_steps=args.max_steps, max_minutes=args.max_minutes, bf16=args.bf16,
-        channels_last=args.channels_last,
+        channels_last=args.channels_last, compile=args.compile,
         clip_grad=args.clip_grad, workers=args.workers, seed=args.seed, device=args.device, init=args.init,
         resume=args.resume)
     summary = train(config)
@@ -477,6 +477,9 @@ def add_train_parser(sub) -> None:
     p.add_argument("--bf16", action="store_true", help="bfloat16 autocast (mixed precision)")
     p.add_argument("--channels-last", action="store_true",
                    help="NHWC/NDHWC weights and activations (cuDNN's native layouts; the same model)")
+    p.add_argument("--compile", action="store_true",
+                   help="torch.compile the training step's network (its first step compiles, for minutes; "
+                        "a resumed run may switch it on or off)")
     p.add_argument("--clip-grad", type=float, help="clip the gradient norm to this value (default: no clipping)")
     p.add_argument("--workers", type=int, default=4, help="DataLoader workers (file datasets)")
     p.add_argument("--seed", type=int, default=0)

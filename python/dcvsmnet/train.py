@@ -96,6 +96,7 @@ class TrainConfig:
     max_minutes: float | None = None  # stop (with a checkpoint) after this much wall time in this process
     bf16: bool = False
     channels_last: bool = False  # NHWC / NDHWC weights and activations (cuDNN's native layouts)
+    compile: bool = False  # torch.compile the training forward and backward (not the validation)
     clip_grad: float | None = None  # max gradient norm; None: no clipping (the authors')
     workers: int = 4
     seed: int = 0
@@ -293,6 +294,9 @@ class Trainer:
         if world > 1:
             ids = [self.process.device.index] if self.process.device.type == "cuda" else None
             self.net = torch.nn.parallel.DistributedDataParallel(self.model, device_ids=ids)
+        if config.compile:
+            # Compiled on the first step (minutes), again if the shapes change; validation stays eager.
+            self.net = torch.compile(self.net)
         if config.dataset in FILE_DATASETS:
             self._prepare_files()
         # Where procedural batches are rendered ahead: one stream for the run (the caching allocator keeps
