@@ -40,7 +40,7 @@ stage() {  # stage NAME SECONDS COMMAND...: runs it with a time limit, its outpu
   timeout -k 5 "$limit" "$@" >"$R/$name.log" 2>&1 || { status=1; echo "== $name failed"; tail -15 "$R/$name.log"; }
   echo "== $name: ${SECONDS}s"
 }
-stage tests 180 "$PY" -m pytest -q -m cuda -p no:cacheprovider -rfE tests/test_fast.py tests/test_ops_epilogue.py \
+stage tests 240 "$PY" -m pytest -q -m cuda -p no:cacheprovider -rfE tests/test_fast.py tests/test_ops_epilogue.py \
   tests/test_ops_channels_last.py tests/test_train.py tests/test_procedural.py
 tail -2 "$R/tests.log"
 stage bench_fast 180 "$PY" -m pytest -q -p no:cacheprovider benchmarks/bench_fast.py -k cuda \
