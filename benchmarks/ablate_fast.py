@@ -41,7 +41,7 @@ def measure(height: int, width: int, rounds: int, device: torch.device) -> list[
     rows = []
     for dtype_name, dtype in DTYPES.items():
         baseline = None
-        left_outs = [n for n in REWRITES if dtype in (torch.bfloat16, torch.float16) or n not in LOW_PRECISION_ONLY]
+        left_outs = [n for n in REWRITES if dtype in fast._LOW_PRECISION or n not in LOW_PRECISION_ONLY]
         for left_out in (None, *left_outs, None):
             patch = mock.patch.object(fast, left_out, REWRITES[left_out]) if left_out else contextlib.nullcontext()
             with patch:

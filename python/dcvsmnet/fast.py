@@ -34,7 +34,7 @@ import dcvsm_ext
 
 from .backend import get_ops
 from .blocks import Conv3d, ConvBnAct, ResidualBlock
-from .model import INPUT_STRIDE, DCVSMNet, _check_images, check_size, to_channels_last
+from .model import INPUT_STRIDE, DCVSMNet, _check_images, channels_last_format, check_size, to_channels_last
 
 DTYPES = (torch.float32, torch.float64, torch.bfloat16, torch.float16)
 _LOW_PRECISION = (torch.bfloat16, torch.float16)
@@ -150,7 +150,7 @@ def _phase_conv(conv: nn.modules.conv._ConvTransposeNd) -> nn.modules.conv._Conv
 
 def _layout_of(x: torch.Tensor) -> torch.memory_format:
     """x's memory format: channels-last (2-D or 3-D) when x is stored so and not also contiguous."""
-    channels_last = {4: torch.channels_last, 5: torch.channels_last_3d}.get(x.dim())
+    channels_last = channels_last_format(x.dim())
     if channels_last is not None and x.is_contiguous(memory_format=channels_last) and not x.is_contiguous():
         return channels_last
     return torch.contiguous_format
@@ -237,7 +237,7 @@ class _OneDNNConvAct(nn.Module):
             y = c(x) if residual is None else c(x) + residual
             return y if self.act is None else self.act(y)
         # The op is not on autocast's lists: inputs take the weights' dtype here, as autocast would.
-        layout = torch.channels_last if x.dim() == 4 else torch.channels_last_3d
+        layout = channels_last_format(x.dim())
         x = x.to(dtype=c.weight.dtype, memory_format=layout)
         conv = (list(c.padding), list(c.stride), list(c.dilation), c.groups)
         if residual is None:

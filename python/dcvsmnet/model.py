@@ -86,12 +86,18 @@ class DCVSMNet(nn.Module):
         return f"variant={self.config.name!r}, ops={self.ops.name!r}"
 
 
+def channels_last_format(dims: int) -> torch.memory_format | None:
+    """The channels-last memory format of a tensor of `dims` dimensions: NHWC for 4, NDHWC for 5, else None."""
+    return {4: torch.channels_last, 5: torch.channels_last_3d}.get(dims)
+
+
 def to_channels_last(module: nn.Module) -> nn.Module:
     """In place: every 4-D and 5-D parameter of `module` in channels-last layout (NHWC / NDHWC), which
     cuDNN and oneDNN run natively; a convolution's output then takes that layout too. Returns `module`."""
     for p in module.parameters():
-        if p.dim() in (4, 5):
-            p.data = p.data.contiguous(memory_format=torch.channels_last if p.dim() == 4 else torch.channels_last_3d)
+        layout = channels_last_format(p.dim())
+        if layout is not None:
+            p.data = p.data.contiguous(memory_format=layout)
     return module
 
 
