@@ -18,7 +18,8 @@
 # (total over all calls) of training allow at the measured speed. Those choices are kept in
 # runs/pretrain/args.txt so that a resumed call trains the same run. A resumed call finds the run in
 # runs/pretrain (kept on a warm machine) or rebuilds it from the parts in transfer/ (the previous
-# call's $OUT state parts, carried back into transfer/). What comes back under $OUT, in few files
+# call's $OUT state parts, carried back into transfer/; the device takes at most 64 MiB of working
+# tree, so move tests/data/upstream_vectors.pt aside for that call). What comes back under $OUT, in few files
 # (the device returns only a handful): best_fp16.pt (the best weights in float16, about 8.8 MB),
 # run.tar.gz (log, curves, choices, benchmark timings, the training output) and state.part-* (the
 # full training state in 15 MiB parts). Training stops early enough (LIMIT, default 570 s from the start
