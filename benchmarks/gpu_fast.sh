@@ -5,7 +5,8 @@
 #
 # Builds the extension in place if it has no CUDA kernels yet, runs the CUDA tests of the fast path's
 # files, times benchmarks/bench_fast.py on cuda (reference vs fast float32 / bfloat16 at 384x1248:
-# batch 1 at default precision and with TF32 off, batch 4), leaves each rewrite out in turn
+# batch 1 at default precision and with TF32 off, batch 4), counts the network's FLOPs against the card's
+# matrix-multiply rate (benchmarks/arithmetic_floor.py), leaves each rewrite out in turn
 # (benchmarks/ablate_fast.py), profiles the kernels (benchmarks/profile_fast.py), measures latency
 # against resolution and, with PAIR (the Motorcycle pair as an .npz, see motorcycle_vs_sgbm.py), the
 # shipped weights' accuracy on the GPU in fp32 and bf16. Everything lands in $OUT/fast.tar.gz (the
@@ -46,6 +47,8 @@ tail -2 "$R/tests.log"
 stage bench_fast 180 "$PY" -m pytest -q -p no:cacheprovider benchmarks/bench_fast.py -k cuda \
   --benchmark-columns=min,median,max --benchmark-json="$R/bench_fast_cuda.json"
 [ -f "$R/bench_fast_cuda.json" ] && "$PY" benchmarks/bench_fast.py "$R/bench_fast_cuda.json" | tee "$R/bench_fast_cuda.md"
+stage floor 60 "$PY" benchmarks/arithmetic_floor.py --device cuda --json "$R/floor.json"
+tail -7 "$R/floor.log"
 stage ablate 120 "$PY" benchmarks/ablate_fast.py --out "$R"
 [ -f "$R/ablate_fast.md" ] && cat "$R/ablate_fast.md"
 stage profile 90 "$PY" benchmarks/profile_fast.py --out "$R"
