@@ -40,6 +40,9 @@ def measure(height: int, width: int, rounds: int, device: torch.device) -> list[
     left, right = (torch.randn(1, 3, height, width, device=device) for _ in range(2))
     rows = []
     for dtype_name, dtype in DTYPES.items():
+        if not fast.bfloat16_supported(device) and dtype == torch.bfloat16:
+            print(f"{device}: no bfloat16 convolutions, no bf16 rows", file=sys.stderr)
+            continue
         baseline = None
         left_outs = [n for n in REWRITES if dtype in fast._LOW_PRECISION or n not in LOW_PRECISION_ONLY]
         for left_out in (None, *left_outs, None):

@@ -35,7 +35,7 @@ import torch.nn.functional as F
 import dcvsm_ext
 from conftest import devices, synchronized
 from dcvsmnet import DCVSMNet
-from dcvsmnet.fast import optimize_for_inference
+from dcvsmnet.fast import bfloat16_supported, optimize_for_inference
 
 HEIGHT, WIDTH = 384, 1248
 ROUNDS = {"cpu": 3, "cuda": 30}
@@ -50,7 +50,8 @@ COMPILE = os.environ.get("DCVSM_BENCH_COMPILE") == "1"  # opt-in: compiling take
 def _cases():
     for device in devices():
         if device == "cpu":
-            yield from (("cpu", "default", 1, impl) for impl in ("reference", "fast-fp32", "fast-bf16"))
+            bf16 = ("fast-bf16",) if bfloat16_supported("cpu") else ()  # none on an AVX2-only CPU
+            yield from (("cpu", "default", 1, impl) for impl in ("reference", "fast-fp32") + bf16)
         else:
             yield from (("cuda", "default", 1, impl) for impl in ("reference", "fast-fp32", "fast-bf16"))
             yield from (("cuda", "tf32-off", 1, impl) for impl in ("reference", "fast-fp32", "fast-fp32-nchw"))

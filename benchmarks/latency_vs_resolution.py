@@ -21,7 +21,7 @@ import time
 import torch
 
 from dcvsmnet import DCVSMNet
-from dcvsmnet.fast import optimize_for_inference
+from dcvsmnet.fast import bfloat16_supported, optimize_for_inference
 from dcvsmnet.io import atomic_output
 
 SIZES = ((256, 512), (384, 1248), (544, 960), (736, 1280))
@@ -56,9 +56,10 @@ def median_ms(fn, rounds: int, warmup: int, device: torch.device) -> float:
 def measure(sizes, rounds: int, device: torch.device) -> list[dict]:
     torch.manual_seed(0)
     reference = DCVSMNet(ops="reference").eval().to(device)
+    impls = {n: d for n, d in IMPLS.items() if d != torch.bfloat16 or bfloat16_supported(device)}
     models = {name: reference if dtype is None else optimize_for_inference(reference, dtype=dtype,
                                                                            max_graphs=len(sizes))
-              for name, dtype in IMPLS.items()}
+              for name, dtype in impls.items()}
     rows = []
     for h, w in sizes:
         g = torch.Generator().manual_seed(h * w)
@@ -74,8 +75,13 @@ def measure(sizes, rounds: int, device: torch.device) -> list[dict]:
     return rows
 
 
+def _measured(rows: list[dict]) -> list[str]:
+    """The implementations the rows hold, in IMPLS order (no bf16 on a CPU without it)."""
+    return [n for n in IMPLS if n in rows[0]]
+
+
 def markdown(rows: list[dict], header: str) -> str:
-    names = list(IMPLS)
+    names = _measured(rows)
     lines = [header, "",
              "| size | " + " | ".join(f"{n} (ms)" for n in names) + " | "
              + " | ".join(f"{n} speedup" for n in names[1:]) + " |",
@@ -98,7 +104,7 @@ def plot_png(rows: list[dict], title: str) -> bytes:
     import io
 
     fig, ax = plt.subplots(figsize=(7, 4.5), dpi=120)
-    for name in IMPLS:
+    for name in _measured(rows):
         ax.plot(x, [r[name] for r in rows], marker="o", label=name)
     for xi, r in zip(x, rows):
         ax.annotate(f"{r['height']}x{r['width']}", (xi, r["reference"]), textcoords="offset points",
@@ -121,7 +127,7 @@ def _plot_cv2(rows, x, title: str) -> bytes:
 
     width, height, margin = 840, 540, 70
     image = np.full((height, width, 3), 255, np.uint8)
-    values = [r[n] for r in rows for n in IMPLS]
+    values = [r[n] for r in rows for n in _measured(rows)]
     lo, hi = math.log10(min(values)) - 0.1, math.log10(max(values)) + 0.1
     x0, x1 = 0.0, max(x) * 1.05
 
@@ -138,7 +144,7 @@ def _plot_cv2(rows, x, title: str) -> bytes:
                 cv2.line(image, (margin, py), (width - margin, py), (220, 220, 220), 1)
                 cv2.putText(image, f"{v:g}", (8, py + 4), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1)
     colours = [(180, 119, 31), (14, 127, 255), (44, 160, 44)]  # BGR
-    for i, (name, colour) in enumerate(zip(IMPLS, colours)):
+    for i, (name, colour) in enumerate(zip(_measured(rows), colours)):
         points = [point(xi, r[name]) for xi, r in zip(x, rows)]
         cv2.polylines(image, [np.array(points, np.int32)], False, colour, 2)
         for p in points:

@@ -72,14 +72,15 @@ def main() -> None:
     left, right, gt = _read_pair(args.pair)
     model = dcvsmnet.load_pretrained(device=device)
     # Built once, outside the timing.
-    fast = {name: dcvsmnet.optimize_for_inference(model, dtype=dtype)
-            for name, dtype in (("fp32", torch.float32), ("bf16", torch.bfloat16))}
+    precisions = {"fp32": torch.float32, "bf16": torch.bfloat16}
+    if not dcvsmnet.bfloat16_supported(device):
+        print(f"{device}: no bfloat16 convolutions here (dcvsmnet.bfloat16_supported): no bf16 row")
+        del precisions["bf16"]
+    fast = {name: dcvsmnet.optimize_for_inference(model, dtype=dtype) for name, dtype in precisions.items()}
     where = "CPU" if device.type == "cpu" else torch.cuda.get_device_name(device)
-    methods = {
-        "DCVSMNet, shipped weights (fp32)": lambda: dcvsmnet.predict(model, left, right),
-        f"DCVSMNet, fast path fp32 ({where})": lambda: dcvsmnet.predict(fast["fp32"], left, right),
-        f"DCVSMNet, fast path bf16 ({where})": lambda: dcvsmnet.predict(fast["bf16"], left, right),
-    }
+    methods = {"DCVSMNet, shipped weights (fp32)": lambda: dcvsmnet.predict(model, left, right)}
+    for name, net in fast.items():
+        methods[f"DCVSMNet, fast path {name} ({where})"] = lambda net=net: dcvsmnet.predict(net, left, right)
     try:
         import cv2  # noqa: F401  (a GPU box may lack OpenCV: the networks' rows still come)
         methods["OpenCV StereoSGBM (3-way, CPU)"] = lambda: sgbm(left, right)

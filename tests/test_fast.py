@@ -15,6 +15,7 @@ import copy
 import numpy as np
 import pytest
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 import dcvsmnet
@@ -24,13 +25,15 @@ from dcvsmnet.evaluate import _as_predictor
 from dcvsmnet.fast import (FastDCVSMNet, _activation_slope, _ConvEpilogue, _FusedResidualBlock, _InFloat32,
                            _OneDNNConvAct, _PhaseShuffle, _fuse_conv_epilogues, _is_phase_decomposable,
                            _keep_in_float32, _phase_conv, _rewrite_transposed_convolutions, _transform,
-                           fold_batchnorm, optimize_for_inference)
+                           bfloat16_supported, fold_batchnorm, optimize_for_inference)
 
 from conftest import devices
 from test_model import _images, _randomize_batchnorm, requires_ext
 
 pytestmark = requires_ext
 CUDA = devices()[1:]  # the "cuda" parameter, which skips itself without a GPU
+requires_cpu_bfloat16 = pytest.mark.skipif(
+    not bfloat16_supported("cpu"), reason="this CPU has no oneDNN bfloat16 convolutions (AVX2 only)")
 
 
 def _model(seed: int = 0, max_disp: int = 64, variant: str = "gwc_and_norm_correlation", device="cpu") -> DCVSMNet:
@@ -124,9 +127,18 @@ def test_conv_epilogue_module_is_conv_then_act(conv, act):
     torch.manual_seed(0)
     x = torch.randn(2, 8, *(6, 10, 12)[3 - conv.weight.dim() + 2:], dtype=torch.float64)
     fused, plain = _ConvEpilogue(conv, _activation_slope(act)), conv(x)
-    assert torch.equal(fused(x), plain if act is None else act(plain))
+    # Exactly: the convolution without bias, then the bias. The module itself may add its bias inside
+    # the convolution, which rounds differently on some CPUs (1e-15 on an AVX2 EPYC's thnn kernel).
+    if conv.transposed:
+        unbiased = F.conv_transpose3d(x, conv.weight, None, conv.stride, conv.padding, conv.output_padding)
+    else:
+        unbiased = conv._conv_forward(x, conv.weight, None)
+    composed = unbiased + conv.bias.view(-1, *[1] * (unbiased.dim() - 2))
+    torch.testing.assert_close(composed, plain, rtol=1e-12, atol=1e-12)
+    assert torch.equal(fused(x), composed if act is None else act(composed))
     residual = torch.randn(plain.shape, dtype=torch.float64)
-    assert torch.equal(fused(x, residual=residual), (plain + residual) if act is None else act(plain + residual))
+    assert torch.equal(fused(x, residual=residual),
+                       (composed + residual) if act is None else act(composed + residual))
 
 
 @pytest.mark.parametrize("bias", [False, True])
@@ -250,6 +262,7 @@ def test_fast_float32_matches_eager():
     assert error.median() < 1e-5 and (error < 1e-4).float().mean() > 0.99, (error.median(), error.max())
 
 
+@requires_cpu_bfloat16
 def test_bfloat16_is_close_to_float64():
     model = _model(seed=5)
     left, right = _images(1, 64, 128, seed=6)
@@ -277,13 +290,14 @@ def test_batch_views_equal_two_calls():
             assert torch.equal(a, b)
 
 
-def test_the_model_passed_in_is_untouched():
+@pytest.mark.parametrize("dtype", [torch.float32, pytest.param(torch.bfloat16, marks=requires_cpu_bfloat16)])
+def test_the_model_passed_in_is_untouched(dtype):
     model = _model(seed=9)
     left, right = _images(1, 32, 64, seed=10)
     state = {k: v.clone() for k, v in model.state_dict().items()}
     before = _eager(model, left, right)
     ops, n_modules = model.ops, len(list(model.modules()))
-    fast = optimize_for_inference(model, dtype=torch.bfloat16)
+    fast = optimize_for_inference(model, dtype=dtype)
     fast(left, right)
     assert model.state_dict().keys() == state.keys()
     assert all(torch.equal(v, state[k]) for k, v in model.state_dict().items())
@@ -371,6 +385,13 @@ def test_the_fast_model_is_inference_only(small_model):
 def test_optimize_rejects_bad_arguments(small_model, kwargs, match):
     with pytest.raises(ValueError, match=match):
         optimize_for_inference(small_model, **kwargs)
+
+
+def test_optimize_rejects_bfloat16_where_the_cpu_has_none(small_model, monkeypatch):
+    monkeypatch.setattr(torch.ops.mkldnn, "_is_mkldnn_bf16_supported", lambda: False)
+    assert not bfloat16_supported("cpu")
+    with pytest.raises(ValueError, match="this CPU has no bfloat16 convolutions .*use torch.float32"):
+        optimize_for_inference(small_model, dtype=torch.bfloat16)
 
 
 def test_optimize_rejects_other_modules(small_model):

@@ -6,6 +6,8 @@
 from __future__ import annotations
 
 import copy
+import dataclasses
+
 import pytest
 import torch
 
@@ -62,21 +64,31 @@ def test_parameter_counts(upstream):
     assert _count(model) == 4_287_072 - dead
 
 
-# The shipped checkpoint has random weights and sits on near-ties of the top-2 selection, so its
-# outputs amplify float32 rounding: a 1-ulp change in one volume moves the train-mode quarter output by
-# ~1e-4 px and can flip a top-2 choice (3.3 px). The reference ops reproduce the vectors bit for bit.
-# The fused volumes sum each group's channels in order, as torch does for most elements, but torch's
-# reduction changes order on the tail of each slice (an internal, machine-dependent blocking), so they
-# differ by an ulp on a few elements; measured here: eval 2.3e-5 px, train full 5.3e-5 px, train
-# quarter 1.45e-4 px at 2 of 512 pixels, against the 1e-4 px target. The check is kept, strict: it
-# fails loudly (XPASS) the day it passes.
+# The vectors are the authors' float32 results from random weights, which amplify float32 rounding: a
+# 1-ulp change in one volume moves the train-mode quarter output by ~1e-4 px, and the eval output sits
+# on a near-tie of the top-2 selection (two costs 3e-8 apart at one quarter-resolution pixel, whose
+# flip moves 144 full-resolution pixels by 1.1 px). So two checks:
+# - bit for bit in float32 (1e-4 px), where the CPU's float32 convolutions round as on the machine that
+#   made the vectors: the AVX512 kernels (every Intel machine of the sessions up to 2026-12-13). An
+#   AVX2-only EPYC's kernels round otherwise: there the reference ops are 1.1 px off at those 144 pixels
+#   and up to 1.9e-3 px off in train mode (measured 2026-12-17), so the check is skipped there. The
+#   fused volumes sum each group's channels in order, as torch does for most elements, but torch's
+#   reduction changes order on the tail of each slice (an internal, machine-dependent blocking), so they
+#   differ by an ulp on a few elements; measured on AVX512: eval 2.3e-5 px, train full 5.3e-5 px, train
+#   quarter 1.45e-4 px at 2 of 512 pixels, against the 1e-4 px target. That check is kept, strict: it
+#   fails loudly (XPASS) the day it passes.
+# - on every machine, in float64: eval within 1e-4 px except where a top-2 choice is within rounding of
+#   a tie, train mode within the vectors' own float32 error (1.5e-3 px from the float64 result).
 _AUTHORS_VECTORS_OPS = [
     "reference",
     pytest.param("ext", marks=pytest.mark.xfail(
         strict=True, reason="float32 rounding order vs torch's reduction; quarter output off by 1.45e-4 px")),
 ]
+_ROUNDS_LIKE_THE_VECTORS = torch.backends.cpu.get_cpu_capability() == "AVX512"
 
 
+@pytest.mark.skipif(not _ROUNDS_LIKE_THE_VECTORS, reason="float32 kernels of another instruction set (not AVX512) "
+                    "round otherwise; test_reproduces_authors_vectors_in_float64 runs instead")
 @pytest.mark.parametrize("ops", _AUTHORS_VECTORS_OPS)
 def test_reproduces_authors_vectors(upstream, ops):
     model = dcvsmnet.load_checkpoint(upstream["checkpoint"], ops=ops)
@@ -89,6 +101,44 @@ def test_reproduces_authors_vectors(upstream, ops):
         full, quarter = model(upstream["left"], upstream["right"])
     torch.testing.assert_close(full, upstream["disp_train_full"], rtol=0, atol=1e-4)
     torch.testing.assert_close(quarter, upstream["disp_train_quarter"], rtol=0, atol=1e-4)
+
+
+def _record_costs(model: DCVSMNet) -> list:
+    """Makes `model` append each cost its top-k regression receives to the returned list."""
+    costs, ops = [], model.ops
+
+    def topk_regression(cost, k):
+        costs.append(cost)
+        return ops.topk_regression(cost, k)
+
+    recording = dataclasses.replace(ops, topk_regression=topk_regression)
+    for m in model.modules():
+        if getattr(m, "ops", None) is ops:
+            m.ops = recording
+    return costs
+
+
+@pytest.mark.parametrize("ops", OPS)
+def test_reproduces_authors_vectors_in_float64(upstream, ops):
+    model = dcvsmnet.load_checkpoint(upstream["checkpoint"], ops=ops).double()
+    left, right = upstream["left"].double(), upstream["right"].double()
+    costs = _record_costs(model)
+    with torch.no_grad():
+        disp = model(left, right)
+        model.train()
+        full, quarter = model(left, right)
+    # Near-ties: the 2nd and 3rd largest costs closer than float32 rounding (costs are ~0.2-0.5, an ulp
+    # 3e-8); each quarter-resolution pixel feeds the 3x3 context neighbourhood of 4x4 full ones.
+    top = costs[0].topk(3, dim=1).values
+    near_tie = (top[:, 1] - top[:, 2] < 1e-6).double().unsqueeze(1)
+    assert near_tie.sum() <= 16, near_tie.sum()  # measured: 11 of 512
+    spread = torch.nn.functional.max_pool2d(near_tie, 3, stride=1, padding=1)
+    decided = torch.nn.functional.interpolate(spread, scale_factor=4).squeeze(1) == 0
+    error = (disp - upstream["disp_eval"].double()).abs()
+    assert error[decided].max() <= 1e-4, error[decided].max()  # measured: 3.9e-6
+    assert decided.float().mean() > 0.7, decided.float().mean()
+    torch.testing.assert_close(full, upstream["disp_train_full"].double(), rtol=0, atol=3e-3)  # measured: 6.0e-4
+    torch.testing.assert_close(quarter, upstream["disp_train_quarter"].double(), rtol=0, atol=3e-3)  # 1.5e-3
 
 
 # Stem input channels of each volume kind (320 features in 20 groups; 12 compressed channels).
@@ -123,8 +173,10 @@ def test_variants_differ_in_the_documented_way():
 
 
 def test_coupling_scales_change_the_output():
-    """Coupling at 1, 2, 3 scales adds modules coarsest first, each of which changes the result."""
-    left, right = _images(1, 32, 64, seed=2)
+    """Coupling at 1, 2, 3 scales adds modules coarsest first, each of which changes the result. In
+    float64: the coarsest module moves this random network's disparity by only 1.7e-4 px (then 15 and
+    71 px), which float32 rounding can hide or mimic."""
+    left, right = (t.double() for t in _images(1, 32, 64, seed=2))
     torch.manual_seed(0)
     full = DCVSMNet(ops="reference").eval()
     _randomize_batchnorm(full, seed=3)
@@ -136,9 +188,9 @@ def test_coupling_scales_change_the_output():
         widths = [c.lower[1].in_channels for c in model.branches[1].hourglass.coupling]
         assert widths == [48, 32, 16][:n]
         with torch.no_grad():
-            outputs.append(model(left, right))
+            outputs.append(model.double()(left, right))
     for a, b in zip(outputs, outputs[1:]):
-        assert (a - b).abs().max() > 1e-3
+        assert (a - b).abs().max() > 1e-5  # far above float64 rounding
 
 
 def _ext_and_reference_models(config: DCVSMNetConfig, seed: int):

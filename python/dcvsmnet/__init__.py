@@ -7,7 +7,7 @@ from .datasets import list_samples, load_sample
 from .depth import StereoGeometry, disparity_to_depth
 from .evaluate import evaluate
 from .export import export_onnx
-from .fast import FastDCVSMNet, optimize_for_inference
+from .fast import FastDCVSMNet, bfloat16_supported, optimize_for_inference
 from .inference import predict
 from .losses import disparity_loss
 from .metrics import bad_pixel_rate, d1_error, end_point_error, valid_mask
@@ -35,6 +35,7 @@ __all__ = [
     "export_onnx",
     "optimize_for_inference",
     "FastDCVSMNet",
+    "bfloat16_supported",
     "TrainConfig",
     "train",
     "disparity_loss",

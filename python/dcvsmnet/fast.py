@@ -536,6 +536,16 @@ def _transform(net: DCVSMNet, target: str, dtype: torch.dtype, channels_last: bo
         to_channels_last(net)
 
 
+def bfloat16_supported(device: torch.device | str) -> bool:
+    """Whether `optimize_for_inference(..., dtype=torch.bfloat16)` runs on `device`: a CUDA card with
+    bfloat16, or a CPU on which oneDNN has bfloat16 convolutions (AMX, avx512bw/vl/dq or avx_ne_convert;
+    an AVX2-only CPU has none, and PyTorch's fallback there is slower than float32)."""
+    device = torch.device(device)
+    if device.type == "cuda":
+        return torch.cuda.is_bf16_supported()
+    return device.type == "cpu" and _has_onednn_fusion() and torch.ops.mkldnn._is_mkldnn_bf16_supported()
+
+
 def optimize_for_inference(model: DCVSMNet, *, dtype: torch.dtype = torch.float32, height: int | None = None,
                            width: int | None = None, batch_size: int | None = None, cuda_graphs: bool = True,
                            channels_last: bool = True, max_graphs: int = 4,
@@ -543,8 +553,8 @@ def optimize_for_inference(model: DCVSMNet, *, dtype: torch.dtype = torch.float3
     """A fast, eval-only copy of `model` on its device (see the module docstring); `model` is untouched.
 
     dtype: the convolutions' precision: torch.float32 (default; the eager network's result up to
-      rounding), torch.float64 (for checks), torch.bfloat16 (CUDA, or a CPU with AMX/avx512-bf16),
-      torch.float16 (CUDA). The output is float32 (float64 for float64).
+      rounding), torch.float64 (for checks), torch.bfloat16 (where `bfloat16_supported(device)`: CUDA,
+      or a CPU with AMX/avx512-bf16; elsewhere a ValueError), torch.float16 (CUDA). The output is float32 (float64 for float64).
     height, width, batch_size: a static input shape (batch_size defaults to 1): on CUDA its graph is
       captured now rather than on the first call.
     cuda_graphs: replay one CUDA graph per input shape, up to `max_graphs` shapes (others run eagerly).
@@ -561,8 +571,10 @@ def optimize_for_inference(model: DCVSMNet, *, dtype: torch.dtype = torch.float3
     device = next(model.parameters()).device
     if dtype == torch.float16 and device.type != "cuda":
         raise ValueError(f"dtype=torch.float16 needs a model on a CUDA device, got {device}")
-    if dtype == torch.bfloat16 and device.type == "cuda" and not torch.cuda.is_bf16_supported():
-        raise ValueError(f"dtype=torch.bfloat16: {torch.cuda.get_device_name(device)} has no bfloat16 support")
+    if dtype == torch.bfloat16 and not bfloat16_supported(device):
+        what = torch.cuda.get_device_name(device) if device.type == "cuda" else "this CPU"
+        raise ValueError(f"dtype=torch.bfloat16: {what} has no bfloat16 convolutions (a CPU needs AMX, "
+                         "avx512bw/vl/dq or avx_ne_convert for oneDNN's); use torch.float32")
     if (height is None) != (width is None):
         raise ValueError(f"height and width go together, got height={height!r}, width={width!r}")
     if batch_size is not None and height is None:
