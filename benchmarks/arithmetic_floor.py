@@ -17,7 +17,7 @@ import functools
 import json
 
 import torch
-from dcvsmnet import DCVSMNet
+from dcvsmnet import DCVSMNet, bfloat16_supported
 from dcvsmnet.io import atomic_output
 from latency_vs_resolution import median_ms  # beside this file
 from torch.utils.flop_counter import FlopCounterMode
@@ -45,6 +45,8 @@ def flops_by_part(height: int, width: int, device: torch.device) -> dict[str, in
 def gemm_rates(device: torch.device) -> dict[str, float]:
     """FLOP/s of a square matrix multiply in each precision the device runs fast."""
     precisions = {"fp32": (torch.float32, False), "bf16": (torch.bfloat16, False)}
+    if not bfloat16_supported(device):  # an AVX2-only CPU: PyTorch's fallback bf16 matmul is very slow
+        del precisions["bf16"]
     if device.type == "cuda":
         precisions["tf32"] = (torch.float32, True)
     rates = {}

@@ -21,6 +21,7 @@ from . import reference  # noqa: E402
 from .ops import (  # noqa: E402
     concat_volume,
     context_upsample,
+    conv3x3_winograd,
     conv_epilogue,
     gwc_subtract_volume,
     gwc_volume,
@@ -42,6 +43,7 @@ __all__ = [
     "topk_regression",
     "context_upsample",
     "conv_epilogue",
+    "conv3x3_winograd",
     "has_cuda",
     "reference",
 ]

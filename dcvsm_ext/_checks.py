@@ -92,8 +92,38 @@ def check_epilogue(x, bias, residual, negative_slope) -> None:
         check_same("x", x, "residual", residual)
         if residual.shape != x.shape:
             raise ValueError(f"residual must be shaped like x {tuple(x.shape)}, got {tuple(residual.shape)}")
+    check_slope(negative_slope)
+
+
+def check_slope(negative_slope) -> None:
     if negative_slope is not None:
         if isinstance(negative_slope, bool) or not isinstance(negative_slope, (int, float)):
             raise TypeError(f"negative_slope must be a float or None, got {type(negative_slope).__name__}")
         if not negative_slope >= 0:  # the backward reads the sign of the input from the output
             raise ValueError(f"negative_slope must be >= 0, got {negative_slope}")
+
+
+def check_conv3x3(x, weight, bias, residual, negative_slope, dilation) -> None:
+    """x: Tensor[B, C, H, W] on the CPU; weight: Tensor[K, C, 3, 3]; bias: Tensor[K]; residual: None or
+    Tensor[B, K, H, W]; negative_slope: None or >= 0; dilation >= 1."""
+    check_tensor("x", x, 4)
+    if x.device.type != "cpu":
+        raise ValueError(f"conv3x3_winograd runs on the CPU only (on CUDA cuDNN picks its own algorithms), "
+                         f"got x on {x.device}")
+    check_tensor("weight", weight, 4)
+    check_same("x", x, "weight", weight)
+    if x.shape[1] < 1 or tuple(weight.shape[1:]) != (x.shape[1], 3, 3):
+        raise ValueError(f"weight must be [K, C, 3, 3] with C = x's {x.shape[1]} channels (C >= 1), "
+                         f"got shape {tuple(weight.shape)}")
+    check_positive_int("dilation", dilation)
+    check_tensor("bias", bias, 1)
+    check_same("x", x, "bias", bias)
+    out_shape = (x.shape[0], weight.shape[0], *x.shape[2:])
+    if bias.shape[0] != out_shape[1]:
+        raise ValueError(f"bias must have one value per output channel ({out_shape[1]}), got shape {tuple(bias.shape)}")
+    if residual is not None:
+        check_tensor("residual", residual, 4)
+        check_same("x", x, "residual", residual)
+        if tuple(residual.shape) != out_shape:
+            raise ValueError(f"residual must be shaped like the output {out_shape}, got {tuple(residual.shape)}")
+    check_slope(negative_slope)

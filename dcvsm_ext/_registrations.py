@@ -159,3 +159,29 @@ def _epilogue_backward(ctx, grad):
 
 
 torch.library.register_autograd("dcvsm_ext::conv_epilogue", _epilogue_backward, setup_context=_epilogue_setup)
+
+
+@torch.library.register_fake("dcvsm_ext::conv3x3_winograd")
+def _(x, weight, bias, residual, negative_slope, dilation):
+    b, _, h, w = x.shape
+    return torch.empty([b, weight.shape[0], h, w], dtype=x.dtype, device=x.device, memory_format=torch.channels_last)
+
+
+def _winograd_setup(ctx, inputs, output):
+    x, weight, _, residual, negative_slope, dilation = inputs
+    ctx.negative_slope, ctx.has_residual, ctx.dilation = negative_slope, residual is not None, dilation
+    ctx.save_for_backward(x, weight, output if negative_slope is not None else None)
+
+
+def _winograd_backward(ctx, grad):
+    # The activation's mask as in conv_epilogue's backward, then PyTorch's own convolution backward.
+    x, weight, out = ctx.saved_tensors
+    if ctx.negative_slope is not None:
+        grad = torch.where(out > 0, grad, grad * ctx.negative_slope)
+    d = ctx.dilation
+    grad_x, grad_weight, _ = torch.ops.aten.convolution_backward(
+        grad, x, weight, None, [1, 1], [d, d], [d, d], False, [0, 0], 1, [True, True, False])
+    return grad_x, grad_weight, grad.sum(dim=[0, 2, 3]), grad if ctx.has_residual else None, None, None
+
+
+torch.library.register_autograd("dcvsm_ext::conv3x3_winograd", _winograd_backward, setup_context=_winograd_setup)

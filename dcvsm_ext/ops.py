@@ -91,3 +91,20 @@ def conv_epilogue(x: torch.Tensor, bias: torch.Tensor, residual: torch.Tensor | 
     """
     _checks.check_epilogue(x, bias, residual, negative_slope)
     return _ops.conv_epilogue(x, bias, residual, None if negative_slope is None else float(negative_slope))
+
+
+def conv3x3_winograd(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor, residual: torch.Tensor | None = None,
+                     negative_slope: float | None = None, dilation: int = 1) -> torch.Tensor:
+    """A 3x3 convolution (stride 1, padding = dilation, so the output is x's size) and its epilogue, by
+    Winograd's F(4x4, 3x3), which does a quarter of direct convolution's multiply-adds:
+    act(conv2d(x, weight, padding=dilation, dilation=dilation) + bias[k] + residual), act as in
+    `conv_epilogue`. CPU only (float32, float64), for inference: its backward is PyTorch's convolution
+    backward. The transforms round differently from direct convolution: float32 results are ~1e-5
+    relative apart from it (float64: ~1e-14).
+
+    x: Tensor[B, C, H, W]; weight: Tensor[K, C, 3, 3]; bias: Tensor[K]; residual: None or Tensor[B, K, H, W]
+    -> Tensor[B, K, H, W], channels-last (NHWC; an NHWC x is read without a copy).
+    """
+    _checks.check_conv3x3(x, weight, bias, residual, negative_slope, dilation)
+    return _ops.conv3x3_winograd(x, weight, bias, residual, None if negative_slope is None else float(negative_slope),
+                                 dilation)

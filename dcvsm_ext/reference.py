@@ -24,6 +24,7 @@ __all__ = [
     "topk_regression",
     "context_upsample",
     "conv_epilogue",
+    "conv3x3_winograd",
 ]
 
 
@@ -146,3 +147,16 @@ def conv_epilogue(x: torch.Tensor, bias: torch.Tensor, residual: torch.Tensor | 
     if negative_slope is None:
         return out
     return F.relu(out) if negative_slope == 0 else F.leaky_relu(out, negative_slope)
+
+
+def conv3x3_winograd(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor, residual: torch.Tensor | None = None,
+                     negative_slope: float | None = None, dilation: int = 1) -> torch.Tensor:
+    """The convolution the fused op computes by Winograd's algorithm, here direct: conv2d(x, weight,
+    padding=dilation, dilation=dilation) without bias, then `conv_epilogue` (bias, residual, activation).
+
+    x: Tensor[B, C, H, W]; weight: Tensor[K, C, 3, 3]; bias: Tensor[K]; residual: None or Tensor[B, K, H, W]
+    -> Tensor[B, K, H, W].
+    """
+    _checks.check_conv3x3(x, weight, bias, residual, negative_slope, dilation)
+    y = F.conv2d(x, weight, None, 1, dilation, dilation)
+    return conv_epilogue(y, bias, residual, negative_slope)

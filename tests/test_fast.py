@@ -23,7 +23,8 @@ from dcvsmnet import VARIANTS, DCVSMNet
 from dcvsmnet.blocks import Conv3d, ConvBnAct, ResidualBlock
 from dcvsmnet.evaluate import _as_predictor
 from dcvsmnet.fast import (FastDCVSMNet, _activation_slope, _ConvEpilogue, _FusedResidualBlock, _InFloat32,
-                           _OneDNNConvAct, _PhaseShuffle, _fuse_conv_epilogues, _is_phase_decomposable,
+                           _OneDNNConvAct, _PhaseShuffle, _WinogradConvAct, _fuse_conv_epilogues,
+                           _is_phase_decomposable, _winograd_applies,
                            _keep_in_float32, _phase_conv, _rewrite_transposed_convolutions, _transform,
                            bfloat16_supported, fold_batchnorm, optimize_for_inference)
 
@@ -116,6 +117,36 @@ def test_onednn_conv_act_is_conv_then_act(conv, act):
         residual = torch.randn(expected.shape)
         torch.testing.assert_close(fused(x, residual=residual), expected + residual, rtol=1e-5, atol=1e-5)
         assert torch.equal(double(x.double(), residual=residual.double()), reference + residual.double())
+
+
+@pytest.mark.parametrize("act", [nn.LeakyReLU(0.2), nn.ReLU(), None])
+@pytest.mark.parametrize("conv", [nn.Conv2d(8, 16, 3, 1, 1), nn.Conv2d(8, 4, 3, 1, 2, dilation=2)])
+def test_winograd_conv_act_is_conv_then_act(conv, act):
+    """The CPU float32 path of same-size 3x3 convolutions: `dcvsm_ext.conv3x3_winograd` with the bias,
+    activation and residual inside; PyTorch's own modules elsewhere (float64 here), exactly."""
+    conv = copy.deepcopy(conv)
+    torch.manual_seed(0)
+    x = torch.randn(2, 8, 10, 13)
+    expected = conv(x) if act is None else act(conv(x))
+    fused = _WinogradConvAct(conv, act)
+    with torch.autograd.profiler.profile() as prof:
+        got = fused(x)
+    assert "dcvsm_ext::conv3x3_winograd" in {e.key for e in prof.key_averages()}
+    torch.testing.assert_close(got, expected, rtol=1e-5, atol=1e-5)
+    double = copy.deepcopy(fused).double()
+    reference = double.conv(x.double())
+    assert torch.equal(double(x.double()), reference if act is None else act(reference))
+    if act is None:
+        residual = torch.randn(expected.shape)
+        torch.testing.assert_close(fused(x, residual=residual), expected + residual, rtol=1e-5, atol=1e-5)
+
+
+def test_winograd_applies_to_same_size_3x3_convolutions_only():
+    assert _winograd_applies(nn.Conv2d(4, 4, 3, 1, 1)) and _winograd_applies(nn.Conv2d(4, 4, 3, 1, 2, dilation=2))
+    for conv in (nn.Conv2d(4, 4, 3, 2, 1), nn.Conv2d(4, 4, 3, 1, 0), nn.Conv2d(4, 4, 1), nn.Conv2d(4, 4, 3, 1, 1, bias=False),
+                 nn.Conv2d(4, 4, 3, 1, 1, groups=2), nn.Conv2d(4, 4, 3, 1, 1, padding_mode="reflect"),
+                 nn.Conv2d(4, 4, 3, 1, (1, 2), dilation=(1, 2)), nn.Conv3d(4, 4, 3, 1, 1)):
+        assert not _winograd_applies(conv), conv
 
 
 @pytest.mark.parametrize("act", [nn.LeakyReLU(0.2), nn.ReLU(), None])
@@ -319,10 +350,15 @@ def test_the_fast_network_is_transformed(small_model):
     assert all(m.inplace for m in net.modules() if isinstance(m, (nn.LeakyReLU, nn.ReLU)))
     # Each hourglass's 16 -> 1 transposed convolution is a plain one whose phases are interleaved.
     assert sum(isinstance(m, _PhaseShuffle) for m in net.modules()) == len(net.branches)
-    # CPU: every plain convolution with its activation is one oneDNN call; the other transposed ones stay.
+    # CPU: every plain convolution with its activation is one call, Winograd's for the same-size 3x3 2-D
+    # ones (float32), oneDNN's for the others; the other transposed ones stay.
     plain = [m for m in small_model.modules() if isinstance(m, ConvBnAct) and not m.conv.transposed]
-    assert len(plain) > 90
-    assert sum(isinstance(m, _OneDNNConvAct) for m in net.modules()) == len(plain) + len(net.branches)
+    same_size_3x3 = [m for m in plain if m.conv.weight.dim() == 4 and m.conv.kernel_size == (3, 3)
+                     and m.conv.stride == (1, 1) and m.conv.padding == m.conv.dilation]
+    assert len(plain) > 90 and len(same_size_3x3) == 57
+    winograd = [m for m in net.modules() if isinstance(m, _WinogradConvAct)]
+    assert len(winograd) == len(same_size_3x3)
+    assert sum(isinstance(m, _OneDNNConvAct) for m in net.modules()) == len(plain) - len(winograd) + len(net.branches)
     # Every residual sum is inside its block's second convolution.
     blocks = sum(isinstance(m, ResidualBlock) for m in small_model.modules())
     assert blocks == 25 and sum(isinstance(m, _FusedResidualBlock) for m in net.modules()) == blocks

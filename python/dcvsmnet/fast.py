@@ -9,7 +9,8 @@ What it changes, in a deep copy (the model passed in is left as it is):
 - CUDA: cuDNN autotuning, and one CUDA graph per input shape, captured on the first call of that shape
   (launch overhead gone); each convolution's bias, activation and residual sum in one pass
   (`dcvsm_ext.conv_epilogue`); CPU: every convolution on oneDNN (`DCVSMNet.use_onednn`), with its bias
-  and activation applied inside the oneDNN call;
+  and activation applied inside the oneDNN call, except in float32 the same-size 3x3 2-D ones, which run
+  by Winograd's algorithm (`dcvsm_ext.conv3x3_winograd`, a quarter of the multiply-adds);
 - each hourglass's 16 -> 1 transposed convolution as an equivalent plain one (`_phase_conv`);
 - optionally bfloat16 (CUDA and CPU with AMX / avx512-bf16) or float16 (CUDA) convolutions under
   autocast, with the top-k regression and the upsampling kept in float32; on CUDA the odd-channel
@@ -257,6 +258,47 @@ def _fuse_conv_activations(net: nn.Module) -> None:
     _replace_children(net, fused)
 
 
+class _WinogradConvAct(nn.Module):
+    """A folded 3x3, stride-1 ConvBnAct as `dcvsm_ext.conv3x3_winograd` (a quarter of the multiply-adds
+    of direct convolution) with its bias, activation and residual sum, for the CPU in float32: 1.7-1.9x
+    faster than oneDNN's direct convolution on the feature extractor's 64- to 320-channel layers on a
+    2-core AVX2 EPYC (benchmarks/bench_conv3x3.py, benchmarks/RESULTS.md). Elsewhere (another device or
+    dtype) it runs the modules.
+
+    x: Tensor[B, C_in, H, W] (, residual shaped like the output) -> Tensor[B, C_out, H, W], channels-last
+    """
+
+    def __init__(self, conv: nn.Conv2d, act: nn.Module | None) -> None:
+        super().__init__()
+        assert _winograd_applies(conv), conv
+        self.conv, self.act, self.negative_slope = conv, act, _activation_slope(act)
+
+    def forward(self, x: torch.Tensor, residual: torch.Tensor | None = None) -> torch.Tensor:
+        c = self.conv
+        if x.device.type != "cpu" or x.dtype != torch.float32 or c.weight.dtype != torch.float32:
+            y = c(x) if residual is None else c(x) + residual
+            return y if self.act is None else self.act(y)
+        return dcvsm_ext.conv3x3_winograd(x, c.weight, c.bias, residual, self.negative_slope, c.dilation[0])
+
+
+def _winograd_applies(conv: nn.Module) -> bool:
+    """A 2-D 3x3 convolution of stride 1 whose zero padding equals its dilation (same-size output), with a
+    bias (a folded BatchNorm's) and no groups."""
+    return (isinstance(conv, nn.Conv2d) and conv.kernel_size == (3, 3) and conv.stride == (1, 1)
+            and conv.groups == 1 and conv.bias is not None and conv.padding_mode == "zeros"
+            and conv.dilation[0] == conv.dilation[1] and tuple(conv.padding) == tuple(conv.dilation))
+
+
+def _use_winograd(net: nn.Module) -> None:
+    """In place: every `_OneDNNConvAct` whose convolution `_winograd_applies` becomes a `_WinogradConvAct`."""
+    def replaced(child):
+        if isinstance(child, _OneDNNConvAct) and _winograd_applies(child.conv):
+            return _WinogradConvAct(child.conv, child.act)
+        return None
+
+    _replace_children(net, replaced)
+
+
 # ---- elsewhere (CUDA, CPU float64): bias, residual and activation in one pass ----------------------
 
 class _ConvEpilogue(nn.Module):
@@ -340,7 +382,8 @@ def _keep_in_float32(net: nn.Module) -> list[_InFloat32]:
 
 class _FusedResidualBlock(nn.Module):
     """A folded ResidualBlock whose shortcut sum happens inside its second convolution (a
-    `_OneDNNConvAct` or `_ConvEpilogue`, which take `residual=`) instead of in a separate add."""
+    `_OneDNNConvAct`, `_WinogradConvAct` or `_ConvEpilogue`, which take `residual=`) instead of in a separate
+    add."""
 
     def __init__(self, block: ResidualBlock) -> None:
         super().__init__()
@@ -355,7 +398,7 @@ def _fuse_residual_sums(net: nn.Module) -> None:
     """In place: every ResidualBlock whose second convolution is a fused one without activation (the sum
     comes after the convolution, before any activation) becomes a `_FusedResidualBlock`."""
     def takes_residual(conv):
-        return (isinstance(conv, _OneDNNConvAct) and conv.act is None
+        return (isinstance(conv, (_OneDNNConvAct, _WinogradConvAct)) and conv.act is None
                 or isinstance(conv, _ConvEpilogue) and conv.negative_slope is None)
 
     def fused(child):
@@ -518,6 +561,8 @@ def _transform(net: DCVSMNet, target: str, dtype: torch.dtype, channels_last: bo
     net.use_onednn(target == "cpu" and dtype == torch.float32)  # oneDNN takes bfloat16 by itself
     if target == "cpu" and dtype in (torch.float32, torch.bfloat16) and _has_onednn_fusion():
         _fuse_conv_activations(net)
+        if dtype == torch.float32:
+            _use_winograd(net)
     elif target == "cuda" or dtype in (torch.float32, torch.float64):  # the CPU epilogue: float32/64
         _fuse_conv_epilogues(net)
     _fuse_residual_sums(net)

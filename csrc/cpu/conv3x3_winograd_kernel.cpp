@@ -1,0 +1,237 @@
+// conv3x3_winograd on the CPU: out = act(conv2d(x, weight, padding=dilation, dilation=dilation) + bias[k]
+// (+ residual)), stride 1, by Winograd's minimal filtering F(4x4, 3x3) (Lavin & Gray, 2016): each 4x4
+// output tile costs 36 multiplications per (input, output) channel pair instead of 144, so a 3x3
+// convolution does a quarter of direct convolution's multiply-adds, as 36 matrix products.
+//
+// Layout: NHWC in and out (channels are the vectorised inner loop of both transforms). A dilated
+// convolution is d*d ordinary ones on the interleaved sub-grids of rows and columns of one phase (y mod d,
+// x mod d), so tiles are taken per phase with stride d. Tiles go in blocks small enough that a block's
+// transformed input and products stay in cache:
+//   V[p][tile][c] = (B^T d B)[p]   (input transform of the tile's 6x6 patch d; p = 6*row + column)
+//   M[p]          = V[p] @ U[p]    (U[p][c][k] = (G g G^T)[p], transformed once per call; one bmm a block)
+//   out tile      = A^T M A        (then bias, residual, activation, in conv_epilogue's order)
+// Rounding differs from direct convolution (the transforms scale values by up to 100): in float32 the
+// result is off by ~1e-6 relative; tests/test_ops_winograd.py measures it.
+#include <ATen/Parallel.h>
+#include <torch/library.h>
+
+#include <algorithm>
+#include <vector>
+
+#include "../checks.h"
+#include "cpu_utils.h"
+
+namespace dcvsm_ext {
+namespace {
+
+constexpr int64_t kTile = 4;           // outputs per tile side
+constexpr int64_t kPatch = 6;          // inputs per tile side: kTile + 3 - 1
+constexpr int64_t kPoints = 36;        // kPatch * kPatch
+constexpr int64_t kBlockTiles = 96;    // tiles per block (the gemms' n)
+
+// U[p][c][k] = (G g G^T)[p] for the filter g = weight[k][c], computed in double.
+template <typename T>
+void transform_weights(const T* weight, T* u, int64_t K, int64_t C) {
+  static constexpr double G[6][3] = {{1.0 / 4, 0, 0},
+                                     {-1.0 / 6, -1.0 / 6, -1.0 / 6},
+                                     {-1.0 / 6, 1.0 / 6, -1.0 / 6},
+                                     {1.0 / 24, 1.0 / 12, 1.0 / 6},
+                                     {1.0 / 24, -1.0 / 12, 1.0 / 6},
+                                     {0, 0, 1}};
+  at::parallel_for(0, K * C, 64, [&](int64_t begin, int64_t end) {
+    for (int64_t kc = begin; kc < end; ++kc) {
+      const int64_t k = kc / C, c = kc % C;
+      const T* g = weight + kc * 9;
+      double gg[6][3];  // G g
+      for (int i = 0; i < 6; ++i)
+        for (int j = 0; j < 3; ++j) gg[i][j] = G[i][0] * g[j] + G[i][1] * g[3 + j] + G[i][2] * g[6 + j];
+      for (int i = 0; i < 6; ++i)
+        for (int j = 0; j < 6; ++j)
+          u[((i * 6 + j) * C + c) * K + k] = static_cast<T>(gg[i][0] * G[j][0] + gg[i][1] * G[j][1] + gg[i][2] * G[j][2]);
+    }
+  });
+}
+
+// B^T applied to six rows of n values each (in[0..5]); result row i goes to out + i * out_stride.
+// Vectorises over the n values.
+template <typename T>
+DCVSM_SIMD_CLONES void input_rows(const T* const* in, T* out, int64_t out_stride, int64_t n) {
+  const T *d0 = in[0], *d1 = in[1], *d2 = in[2], *d3 = in[3], *d4 = in[4], *d5 = in[5];
+  T *r0 = out, *r1 = out + out_stride, *r2 = r1 + out_stride, *r3 = r2 + out_stride, *r4 = r3 + out_stride,
+    *r5 = r4 + out_stride;
+#pragma omp simd
+  for (int64_t c = 0; c < n; ++c) {
+    const T a = d1[c], b = d2[c], e = d3[c], f = d4[c];
+    r0[c] = T(4) * d0[c] - T(5) * b + f;
+    r1[c] = -T(4) * (a + b) + e + f;
+    r2[c] = T(4) * (a - b) - e + f;
+    r3[c] = T(2) * (e - a) - b + f;
+    r4[c] = T(2) * (a - e) - b + f;
+    r5[c] = T(4) * a - T(5) * e + d5[c];
+  }
+}
+
+// A^T applied to six rows of n values each: four result rows.
+template <typename T>
+DCVSM_SIMD_CLONES void output_rows(const T* const* in, T* const* out, int64_t n) {
+  const T *m0 = in[0], *m1 = in[1], *m2 = in[2], *m3 = in[3], *m4 = in[4], *m5 = in[5];
+  T *s0 = out[0], *s1 = out[1], *s2 = out[2], *s3 = out[3];
+#pragma omp simd
+  for (int64_t c = 0; c < n; ++c) {
+    const T p = m1[c] + m2[c], q = m1[c] - m2[c], r = m3[c] + m4[c], t = m3[c] - m4[c];
+    s0[c] = m0[c] + p + r;
+    s1[c] = q + T(2) * t;
+    s2[c] = p + T(4) * r;
+    s3[c] = q + T(8) * t + m5[c];
+  }
+}
+
+// conv_epilogue's numbers: v + bias, + residual, then LeakyReLU (slope 0: ReLU, 0 even at -inf; NaN stays
+// NaN), written without short-circuits so that the loop vectorises.
+template <typename T, bool kResidual, bool kAct>
+DCVSM_SIMD_CLONES void epilogue_pixel(const T* __restrict__ y, const T* __restrict__ bias,
+                                      const T* __restrict__ residual, T* __restrict__ out, int64_t K, T slope) {
+  const bool relu = slope == T(0);
+#pragma omp simd
+  for (int64_t k = 0; k < K; ++k) {
+    T v = y[k] + bias[k];
+    if (kResidual) v = v + residual[k];
+    const T negative = relu ? T(0) : v * slope;
+    out[k] = !kAct || ((v > T(0)) | (v != v)) ? v : negative;
+  }
+}
+
+struct Geometry {
+  int64_t N, C, K, H, W, d, tiles_y, tiles_x, tiles;
+};
+
+template <typename T, bool kResidual, bool kAct>
+void winograd(const Geometry& g, const T* x, const at::Tensor& u_all, const T* bias, const T* residual, T* out,
+              T slope) {
+  const int64_t C = g.C, K = g.K, H = g.H, W = g.W, d = g.d;
+  const int64_t blocks = (g.tiles + kBlockTiles - 1) / kBlockTiles;
+  at::parallel_for(0, blocks, 1, [&](int64_t block_begin, int64_t block_end) {
+    std::vector<T> zeros(C, T(0)), rows(kPatch * kPatch * C), v(kPoints * kBlockTiles * C),
+        m(kPoints * kBlockTiles * K), cols(kTile * kPatch * K), y(kTile * kTile * K);
+    for (int64_t block = block_begin; block < block_end; ++block) {
+      const int64_t first = block * kBlockTiles, count = std::min(kBlockTiles, g.tiles - first);
+      // Input transform of each tile into V[p][tile][c].
+      for (int64_t t = 0; t < count; ++t) {
+        int64_t tile = first + t;
+        const int64_t tx = tile % g.tiles_x, ty = (tile /= g.tiles_x) % g.tiles_y;
+        const int64_t px = (tile /= g.tiles_y) % d, py = (tile /= d) % d, n = tile / d;
+        const T* patch[kPatch][kPatch];
+        for (int64_t s = 0; s < kPatch; ++s) {
+          const int64_t iy = py + d * (kTile * ty + s - 1);
+          for (int64_t r = 0; r < kPatch; ++r) {
+            const int64_t ix = px + d * (kTile * tx + r - 1);
+            const bool inside = iy >= 0 && iy < H && ix >= 0 && ix < W;
+            patch[s][r] = inside ? x + ((n * H + iy) * W + ix) * C : zeros.data();
+          }
+        }
+        // Along the patch's rows (for each column r), then along its columns (for each result row i).
+        for (int64_t r = 0; r < kPatch; ++r) {
+          const T* column[kPatch] = {patch[0][r], patch[1][r], patch[2][r], patch[3][r], patch[4][r], patch[5][r]};
+          input_rows(column, rows.data() + r * C, kPatch * C, C);  // rows[i][r][c]
+        }
+        for (int64_t i = 0; i < kPatch; ++i) {
+          const T* row = rows.data() + i * kPatch * C;
+          const T* in[kPatch] = {row, row + C, row + 2 * C, row + 3 * C, row + 4 * C, row + 5 * C};
+          input_rows(in, v.data() + (i * kPatch * kBlockTiles + t) * C, kBlockTiles * C, C);  // V[6i + j][t][c]
+        }
+      }
+      // M[p] (count x K) = V[p] (count x C) @ U[p] (C x K): one batched product over the 36 points (inside
+      // parallel_for it runs on this thread).
+      auto v_block = at::from_blob(v.data(), {kPoints, count, C}, {kBlockTiles * C, C, 1}, u_all.options());
+      auto m_block = at::from_blob(m.data(), {kPoints, count, K}, {kBlockTiles * K, K, 1}, u_all.options());
+      at::bmm_out(m_block, v_block, u_all);
+      // Output transform, epilogue, store.
+      for (int64_t t = 0; t < count; ++t) {
+        int64_t tile = first + t;
+        const int64_t tx = tile % g.tiles_x, ty = (tile /= g.tiles_x) % g.tiles_y;
+        const int64_t px = (tile /= g.tiles_y) % d, py = (tile /= d) % d, n = tile / d;
+        for (int64_t j = 0; j < kPatch; ++j) {  // along rows, for each column j: cols[a][j][k]
+          const T* in[kPatch];
+          for (int64_t i = 0; i < kPatch; ++i) in[i] = m.data() + ((i * kPatch + j) * kBlockTiles + t) * K;
+          T* res[kTile] = {cols.data() + j * K, cols.data() + (kPatch + j) * K, cols.data() + (2 * kPatch + j) * K,
+                           cols.data() + (3 * kPatch + j) * K};
+          output_rows(in, res, K);
+        }
+        for (int64_t a = 0; a < kTile; ++a) {  // along columns: y[a][b][k]
+          const T* row = cols.data() + a * kPatch * K;
+          const T* in[kPatch] = {row, row + K, row + 2 * K, row + 3 * K, row + 4 * K, row + 5 * K};
+          T* res[kTile] = {y.data() + (a * kTile) * K, y.data() + (a * kTile + 1) * K, y.data() + (a * kTile + 2) * K,
+                           y.data() + (a * kTile + 3) * K};
+          output_rows(in, res, K);
+        }
+        for (int64_t a = 0; a < kTile; ++a) {
+          const int64_t oy = py + d * (kTile * ty + a);
+          if (oy >= H) break;
+          for (int64_t b = 0; b < kTile; ++b) {
+            const int64_t ox = px + d * (kTile * tx + b);
+            if (ox >= W) break;
+            const int64_t o = ((n * H + oy) * W + ox) * K;
+            epilogue_pixel<T, kResidual, kAct>(y.data() + (a * kTile + b) * K, bias, kResidual ? residual + o : nullptr,
+                                               out + o, K, slope);
+          }
+        }
+      }
+    }
+  });
+}
+
+at::Tensor conv3x3_winograd(const at::Tensor& x_in, const at::Tensor& weight_in, const at::Tensor& bias_in,
+                            const c10::optional<at::Tensor>& residual_in, c10::optional<double> negative_slope,
+                            int64_t dilation) {
+  constexpr const char* op = "conv3x3_winograd";
+  check_floating(op, "x", x_in, 4);
+  check_floating(op, "weight", weight_in, 4);
+  check_floating(op, "bias", bias_in, 1);
+  check_same_device_dtype(op, x_in, weight_in);
+  check_same_device_dtype(op, x_in, bias_in);
+  TORCH_CHECK_TYPE(x_in.scalar_type() == at::kFloat || x_in.scalar_type() == at::kDouble, op,
+                   ": x must be float32 or float64, got ", x_in.scalar_type());
+  const int64_t N = x_in.size(0), C = x_in.size(1), H = x_in.size(2), W = x_in.size(3), K = weight_in.size(0);
+  TORCH_CHECK_VALUE(weight_in.size(1) == C && weight_in.size(2) == 3 && weight_in.size(3) == 3, op,
+                    ": weight must be [K, ", C, ", 3, 3], got ", weight_in.sizes());
+  TORCH_CHECK_VALUE(bias_in.size(0) == K, op, ": bias must have ", K, " elements, got ", bias_in.size(0));
+  TORCH_CHECK_VALUE(dilation >= 1, op, ": dilation must be >= 1, got ", dilation);
+  TORCH_CHECK_VALUE(!negative_slope.has_value() || *negative_slope >= 0, op, ": negative_slope must be >= 0, got ",
+                    negative_slope.value_or(0));
+  if (residual_in.has_value()) {
+    check_same_device_dtype(op, x_in, *residual_in);
+    TORCH_CHECK_VALUE(residual_in->sizes() == at::IntArrayRef({N, K, H, W}), op, ": residual must be [", N, ", ", K,
+                      ", ", H, ", ", W, "], got ", residual_in->sizes());
+  }
+  TORCH_CHECK_VALUE(C >= 1, op, ": x must have at least one channel");
+  const auto nhwc = at::MemoryFormat::ChannelsLast;
+  auto out = cpu::empty_output({N, H, W, K}, x_in.options()).permute({0, 3, 1, 2});  // NCHW, channels-last
+  if (out.numel() == 0) return out;
+  const auto x = x_in.contiguous(nhwc), weight = weight_in.contiguous(), bias = bias_in.contiguous();
+  const auto residual = residual_in.has_value() ? residual_in->contiguous(nhwc) : at::Tensor();
+  Geometry g{N, C, K, H, W, dilation, 0, 0, 0};
+  const int64_t phase_h = (H + dilation - 1) / dilation, phase_w = (W + dilation - 1) / dilation;
+  g.tiles_y = (phase_h + kTile - 1) / kTile;
+  g.tiles_x = (phase_w + kTile - 1) / kTile;
+  g.tiles = N * dilation * dilation * g.tiles_y * g.tiles_x;
+  AT_DISPATCH_FLOATING_TYPES(x.scalar_type(), op, [&] {
+    auto u = at::empty({kPoints, C, K}, weight.options());
+    transform_weights(weight.const_data_ptr<scalar_t>(), u.mutable_data_ptr<scalar_t>(), K, C);
+    const auto slope = static_cast<scalar_t>(negative_slope.value_or(0.0));
+    const auto run = [&](auto with_residual, auto with_act) {
+      winograd<scalar_t, decltype(with_residual)::value, decltype(with_act)::value>(
+          g, x.const_data_ptr<scalar_t>(), u, bias.const_data_ptr<scalar_t>(),
+          residual.defined() ? residual.const_data_ptr<scalar_t>() : nullptr, out.mutable_data_ptr<scalar_t>(), slope);
+    };
+    using Y = std::true_type;
+    using F = std::false_type;
+    residual.defined() ? (negative_slope ? run(Y{}, Y{}) : run(Y{}, F{})) : (negative_slope ? run(F{}, Y{}) : run(F{}, F{}));
+  });
+  return out;
+}
+
+}  // namespace
+
+TORCH_LIBRARY_IMPL(dcvsm_ext, CPU, m) { m.impl("conv3x3_winograd", &conv3x3_winograd); }
+
+}  // namespace dcvsm_ext
