@@ -97,54 +97,42 @@ def test_fold_batchnorm_keeps_what_it_cannot_fold():
         assert isinstance(seq[-1], nn.BatchNorm2d)
 
 
+_ONEDNN, _WINOGRAD = "mkldnn::_convolution_pointwise", "dcvsm_ext::conv3x3_winograd"
+
+
 @pytest.mark.parametrize("act", [nn.LeakyReLU(0.2), nn.ReLU(), None])
-@pytest.mark.parametrize("conv", [nn.Conv2d(8, 16, 3, 2, 1), Conv3d(8, 16, (1, 3, 3), 1, (0, 2, 2), dilation=(1, 2, 2))])
-def test_onednn_conv_act_is_conv_then_act(conv, act):
-    """The CPU fusion: one oneDNN call with bias and activation inside; PyTorch's own modules elsewhere."""
+@pytest.mark.parametrize("fusion, conv, kernel", [
+    (_OneDNNConvAct, nn.Conv2d(8, 16, 3, 2, 1), _ONEDNN),
+    (_OneDNNConvAct, Conv3d(8, 16, (1, 3, 3), 1, (0, 2, 2), dilation=(1, 2, 2)), _ONEDNN),
+    (_WinogradConvAct, nn.Conv2d(8, 16, 3, 1, 1), _WINOGRAD),
+    (_WinogradConvAct, nn.Conv2d(8, 4, 3, 1, 2, dilation=2), _WINOGRAD),
+])
+def test_cpu_conv_act_is_conv_then_act(fusion, conv, kernel, act):
+    """The CPU float32 fusions: one call with bias and activation inside (oneDNN's, or Winograd's for the
+    same-size 3x3 2-D convolutions); PyTorch's own modules elsewhere (float64 here), exactly."""
     conv = copy.deepcopy(conv)  # the parameters are shared between cases
     torch.manual_seed(0)
     x = torch.randn(2, 8, *(6, 10, 12)[3 - conv.weight.dim() + 2:])
     expected = conv(x) if act is None else act(conv(x))
-    fused = _OneDNNConvAct(conv, act)
+    fused = fusion(conv, act)
     with torch.autograd.profiler.profile() as prof:
         got = fused(x)
-    assert "mkldnn::_convolution_pointwise" in {e.key for e in prof.key_averages()}
+    assert kernel in {e.key for e in prof.key_averages()}
     torch.testing.assert_close(got, expected, rtol=1e-5, atol=1e-5)
-    double = copy.deepcopy(fused).double()  # no float64 in oneDNN: the two modules, exactly
+    double = copy.deepcopy(fused).double()
     reference = double.conv(x.double())
     assert torch.equal(double(x.double()), reference if act is None else act(reference))
-    if act is None:  # a ResidualBlock's second convolution: the shortcut summed inside the oneDNN call
+    if act is None:  # a ResidualBlock's second convolution: the shortcut summed inside the call
         residual = torch.randn(expected.shape)
         torch.testing.assert_close(fused(x, residual=residual), expected + residual, rtol=1e-5, atol=1e-5)
         assert torch.equal(double(x.double(), residual=residual.double()), reference + residual.double())
 
 
-@pytest.mark.parametrize("act", [nn.LeakyReLU(0.2), nn.ReLU(), None])
-@pytest.mark.parametrize("conv", [nn.Conv2d(8, 16, 3, 1, 1), nn.Conv2d(8, 4, 3, 1, 2, dilation=2)])
-def test_winograd_conv_act_is_conv_then_act(conv, act):
-    """The CPU float32 path of same-size 3x3 convolutions: `dcvsm_ext.conv3x3_winograd` with the bias,
-    activation and residual inside; PyTorch's own modules elsewhere (float64 here), exactly."""
-    conv = copy.deepcopy(conv)
-    torch.manual_seed(0)
-    x = torch.randn(2, 8, 10, 13)
-    expected = conv(x) if act is None else act(conv(x))
-    fused = _WinogradConvAct(conv, act)
-    with torch.autograd.profiler.profile() as prof:
-        got = fused(x)
-    assert "dcvsm_ext::conv3x3_winograd" in {e.key for e in prof.key_averages()}
-    torch.testing.assert_close(got, expected, rtol=1e-5, atol=1e-5)
-    double = copy.deepcopy(fused).double()
-    reference = double.conv(x.double())
-    assert torch.equal(double(x.double()), reference if act is None else act(reference))
-    if act is None:
-        residual = torch.randn(expected.shape)
-        torch.testing.assert_close(fused(x, residual=residual), expected + residual, rtol=1e-5, atol=1e-5)
-
-
 def test_winograd_applies_to_same_size_3x3_convolutions_only():
     assert _winograd_applies(nn.Conv2d(4, 4, 3, 1, 1)) and _winograd_applies(nn.Conv2d(4, 4, 3, 1, 2, dilation=2))
-    for conv in (nn.Conv2d(4, 4, 3, 2, 1), nn.Conv2d(4, 4, 3, 1, 0), nn.Conv2d(4, 4, 1), nn.Conv2d(4, 4, 3, 1, 1, bias=False),
-                 nn.Conv2d(4, 4, 3, 1, 1, groups=2), nn.Conv2d(4, 4, 3, 1, 1, padding_mode="reflect"),
+    for conv in (nn.Conv2d(4, 4, 3, 2, 1), nn.Conv2d(4, 4, 3, 1, 0), nn.Conv2d(4, 4, 1),
+                 nn.Conv2d(4, 4, 3, 1, 1, bias=False), nn.Conv2d(4, 4, 3, 1, 1, groups=2),
+                 nn.Conv2d(4, 4, 3, 1, 1, padding_mode="reflect"),
                  nn.Conv2d(4, 4, 3, 1, (1, 2), dilation=(1, 2)), nn.Conv3d(4, 4, 3, 1, 1)):
         assert not _winograd_applies(conv), conv
 

@@ -135,8 +135,8 @@ def test_reproduces_authors_vectors_in_float64(upstream, ops):
     spread = torch.nn.functional.max_pool2d(near_tie, 3, stride=1, padding=1)
     decided = torch.nn.functional.interpolate(spread, scale_factor=4).squeeze(1) == 0
     error = (disp - upstream["disp_eval"].double()).abs()
-    assert error[decided].max() <= 1e-4, error[decided].max()  # measured: 3.9e-6
-    assert decided.float().mean() > 0.7, decided.float().mean()
+    assert error[decided].max() <= 1e-4, error[decided].max()  # measured: 3.0e-5
+    assert decided.float().mean() > 0.7, decided.float().mean()  # measured: 0.83
     torch.testing.assert_close(full, upstream["disp_train_full"].double(), rtol=0, atol=3e-3)  # measured: 6.0e-4
     torch.testing.assert_close(quarter, upstream["disp_train_quarter"].double(), rtol=0, atol=3e-3)  # 1.5e-3
 

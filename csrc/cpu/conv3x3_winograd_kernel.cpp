@@ -10,8 +10,8 @@
 //   V[p][tile][c] = (B^T d B)[p]   (input transform of the tile's 6x6 patch d; p = 6*row + column)
 //   M[p]          = V[p] @ U[p]    (U[p][c][k] = (G g G^T)[p], transformed once per call; one bmm a block)
 //   out tile      = A^T M A        (then bias, residual, activation, in conv_epilogue's order)
-// Rounding differs from direct convolution (the transforms scale values by up to 100): in float32 the
-// result is off by ~1e-6 relative; tests/test_ops_winograd.py measures it.
+// Rounding differs from direct convolution (the transforms scale values by up to ~100): float32 results
+// are 4-7e-6 relative from exact, direct convolution's 0.5-1.2e-6 (tests/test_ops_winograd.py).
 #include <ATen/Parallel.h>
 #include <torch/library.h>
 
@@ -47,7 +47,8 @@ void transform_weights(const T* weight, T* u, int64_t K, int64_t C) {
         for (int j = 0; j < 3; ++j) gg[i][j] = G[i][0] * g[j] + G[i][1] * g[3 + j] + G[i][2] * g[6 + j];
       for (int i = 0; i < 6; ++i)
         for (int j = 0; j < 6; ++j)
-          u[((i * 6 + j) * C + c) * K + k] = static_cast<T>(gg[i][0] * G[j][0] + gg[i][1] * G[j][1] + gg[i][2] * G[j][2]);
+          u[((i * 6 + j) * C + c) * K + k] =
+              static_cast<T>(gg[i][0] * G[j][0] + gg[i][1] * G[j][1] + gg[i][2] * G[j][2]);
     }
   });
 }
@@ -105,6 +106,21 @@ struct Geometry {
   int64_t N, C, K, H, W, d, tiles_y, tiles_x, tiles;
 };
 
+// Tile `index` of the image n, phase (py, px), tile row ty and column tx within that phase's sub-grid.
+struct Tile {
+  int64_t n, py, px, ty, tx;
+};
+
+inline Tile tile_at(const Geometry& g, int64_t index) {
+  Tile t;
+  t.tx = index % g.tiles_x;
+  t.ty = (index /= g.tiles_x) % g.tiles_y;
+  t.px = (index /= g.tiles_y) % g.d;
+  t.py = (index /= g.d) % g.d;
+  t.n = index / g.d;
+  return t;
+}
+
 template <typename T, bool kResidual, bool kAct>
 void winograd(const Geometry& g, const T* x, const at::Tensor& u_all, const T* bias, const T* residual, T* out,
               T slope) {
@@ -117,9 +133,7 @@ void winograd(const Geometry& g, const T* x, const at::Tensor& u_all, const T* b
       const int64_t first = block * kBlockTiles, count = std::min(kBlockTiles, g.tiles - first);
       // Input transform of each tile into V[p][tile][c].
       for (int64_t t = 0; t < count; ++t) {
-        int64_t tile = first + t;
-        const int64_t tx = tile % g.tiles_x, ty = (tile /= g.tiles_x) % g.tiles_y;
-        const int64_t px = (tile /= g.tiles_y) % d, py = (tile /= d) % d, n = tile / d;
+        const auto [n, py, px, ty, tx] = tile_at(g, first + t);
         const T* patch[kPatch][kPatch];
         for (int64_t s = 0; s < kPatch; ++s) {
           const int64_t iy = py + d * (kTile * ty + s - 1);
@@ -147,9 +161,7 @@ void winograd(const Geometry& g, const T* x, const at::Tensor& u_all, const T* b
       at::bmm_out(m_block, v_block, u_all);
       // Output transform, epilogue, store.
       for (int64_t t = 0; t < count; ++t) {
-        int64_t tile = first + t;
-        const int64_t tx = tile % g.tiles_x, ty = (tile /= g.tiles_x) % g.tiles_y;
-        const int64_t px = (tile /= g.tiles_y) % d, py = (tile /= d) % d, n = tile / d;
+        const auto [n, py, px, ty, tx] = tile_at(g, first + t);
         for (int64_t j = 0; j < kPatch; ++j) {  // along rows, for each column j: cols[a][j][k]
           const T* in[kPatch];
           for (int64_t i = 0; i < kPatch; ++i) in[i] = m.data() + ((i * kPatch + j) * kBlockTiles + t) * K;
@@ -225,7 +237,8 @@ at::Tensor conv3x3_winograd(const at::Tensor& x_in, const at::Tensor& weight_in,
     };
     using Y = std::true_type;
     using F = std::false_type;
-    residual.defined() ? (negative_slope ? run(Y{}, Y{}) : run(Y{}, F{})) : (negative_slope ? run(F{}, Y{}) : run(F{}, F{}));
+    const bool act = negative_slope.has_value();
+    residual.defined() ? (act ? run(Y{}, Y{}) : run(Y{}, F{})) : (act ? run(F{}, Y{}) : run(F{}, F{}));
   });
   return out;
 }

@@ -599,7 +599,8 @@ def optimize_for_inference(model: DCVSMNet, *, dtype: torch.dtype = torch.float3
 
     dtype: the convolutions' precision: torch.float32 (default; the eager network's result up to
       rounding), torch.float64 (for checks), torch.bfloat16 (where `bfloat16_supported(device)`: CUDA,
-      or a CPU with AMX/avx512-bf16; elsewhere a ValueError), torch.float16 (CUDA). The output is float32 (float64 for float64).
+      or a CPU with AMX/avx512-bf16; elsewhere a ValueError), torch.float16 (CUDA). The output is
+      float32 (float64 for float64).
     height, width, batch_size: a static input shape (batch_size defaults to 1): on CUDA its graph is
       captured now rather than on the first call.
     cuda_graphs: replay one CUDA graph per input shape, up to `max_graphs` shapes (others run eagerly).
