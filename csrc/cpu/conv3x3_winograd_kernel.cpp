@@ -20,6 +20,7 @@
 
 #include "../checks.h"
 #include "cpu_utils.h"
+#include "epilogue_row.h"
 
 namespace dcvsm_ext {
 namespace {
@@ -84,21 +85,6 @@ DCVSM_SIMD_CLONES void output_rows(const T* const* in, T* const* out, int64_t n)
     s1[c] = q + T(2) * t;
     s2[c] = p + T(4) * r;
     s3[c] = q + T(8) * t + m5[c];
-  }
-}
-
-// conv_epilogue's numbers: v + bias, + residual, then LeakyReLU (slope 0: ReLU, 0 even at -inf; NaN stays
-// NaN), written without short-circuits so that the loop vectorises.
-template <typename T, bool kResidual, bool kAct>
-DCVSM_SIMD_CLONES void epilogue_pixel(const T* __restrict__ y, const T* __restrict__ bias,
-                                      const T* __restrict__ residual, T* __restrict__ out, int64_t K, T slope) {
-  const bool relu = slope == T(0);
-#pragma omp simd
-  for (int64_t k = 0; k < K; ++k) {
-    T v = y[k] + bias[k];
-    if (kResidual) v = v + residual[k];
-    const T negative = relu ? T(0) : v * slope;
-    out[k] = !kAct || ((v > T(0)) | (v != v)) ? v : negative;
   }
 }
 
@@ -183,8 +169,8 @@ void winograd(const Geometry& g, const T* x, const at::Tensor& u_all, const T* b
             const int64_t ox = px + d * (kTile * tx + b);
             if (ox >= W) break;
             const int64_t o = ((n * H + oy) * W + ox) * K;
-            epilogue_pixel<T, kResidual, kAct>(y.data() + (a * kTile + b) * K, bias, kResidual ? residual + o : nullptr,
-                                               out + o, K, slope);
+            cpu::epilogue_row<T, true, kResidual, kAct>(y.data() + (a * kTile + b) * K,
+                                                        kResidual ? residual + o : nullptr, bias, out + o, K, slope);
           }
         }
       }

@@ -6,29 +6,10 @@
 #include <algorithm>
 
 #include "../epilogue.h"
-#include "cpu_utils.h"
+#include "epilogue_row.h"
 
 namespace dcvsm_ext {
 namespace {
-
-// LeakyReLU as torch computes it, and for slope 0 ReLU's 0 even at -inf (where v * 0 would be NaN).
-template <typename T>
-inline T activation(T v, T slope) {
-  return v > T(0) || v != v ? v : (slope == T(0) ? T(0) : v * slope);
-}
-
-// One row of `len` elements that vectorises: a channels-last pixel (its C channels, bias[j]) or a plane of
-// a contiguous tensor (one channel, bias[0]).
-template <typename scalar_t, bool kChannelsInRow, bool kResidual, bool kAct>
-DCVSM_SIMD_CLONES void epilogue_row(const scalar_t* __restrict__ x, const scalar_t* __restrict__ residual,
-                                    const scalar_t* __restrict__ bias, scalar_t* __restrict__ out, int64_t len,
-                                    scalar_t slope) {
-  for (int64_t j = 0; j < len; ++j) {
-    scalar_t v = x[j] + bias[kChannelsInRow ? j : 0];
-    if (kResidual) v = v + residual[j];
-    out[j] = kAct ? activation(v, slope) : v;
-  }
-}
 
 template <typename scalar_t, bool kChannelsInRow, bool kResidual, bool kAct>
 void epilogue_rows(const EpilogueArgs& a, scalar_t slope) {
@@ -40,9 +21,9 @@ void epilogue_rows(const EpilogueArgs& a, scalar_t slope) {
   at::parallel_for(0, rows, std::max<int64_t>(1, (1 << 14) / len), [&](int64_t begin, int64_t end) {
     for (int64_t row = begin; row < end; ++row) {
       const int64_t o = row * len;
-      epilogue_row<scalar_t, kChannelsInRow, kResidual, kAct>(x + o, kResidual ? residual + o : nullptr,
-                                                              kChannelsInRow ? bias : bias + row % a.channels,
-                                                              out + o, len, slope);
+      cpu::epilogue_row<scalar_t, kChannelsInRow, kResidual, kAct>(x + o, kResidual ? residual + o : nullptr,
+                                                                   kChannelsInRow ? bias : bias + row % a.channels,
+                                                                   out + o, len, slope);
     }
   });
 }
