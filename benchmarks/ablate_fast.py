@@ -1,7 +1,8 @@
 """What each rewrite of the fast path buys on this GPU: the fast path with all of them, then with
 each one left out in turn, then with all of them again (drift), in one process, batch 1, 192
-disparities, the shipped weights, random images, PyTorch's default precision settings, for float32
-and bfloat16 (the rewrites for 16-bit precision only are not left out in float32). Medians of
+disparities, the shipped weights, random images, for float32 and bfloat16 at PyTorch's default
+precision settings and float32 with TF32 off ("fp32-ieee"); each rewrite is left out only in the
+precisions where it changes the model. Medians of
 synchronised calls after a warm-up (which captures the CUDA graph). A rewrite that does not pay on a
 card shows here first; the disparity differences to the all-rewrites model are rounding.
 
@@ -24,14 +25,19 @@ import torch
 
 from dcvsmnet import fast, load_pretrained
 from dcvsmnet.io import atomic_output
-from latency_vs_resolution import median_ms  # beside this file
+from latency_vs_resolution import median_ms, precision  # beside this file
 
-REWRITES = {  # name of the function in dcvsmnet.fast -> its no-op
-    "_rewrite_transposed_convolutions": lambda net: None,
-    "_keep_in_float32": lambda net: [],
+# name of the function in dcvsmnet.fast -> (its no-op, the precisions in which it changes the model)
+REWRITES = {
+    "_rewrite_transposed_convolutions": (lambda net: None, {"fp32", "bf16", "fp32-ieee"}),
+    "_keep_in_float32": (lambda net: [], {"bf16"}),
+    "_use_winograd_on_cuda": (lambda net: None, {"fp32-ieee"}),
 }
-LOW_PRECISION_ONLY = {"_keep_in_float32"}
-DTYPES = {"fp32": torch.float32, "bf16": torch.bfloat16}
+# name -> (dtype, precision settings); "fp32-ieee": float32 with TF32 off (convolutions and matmuls)
+PRECISIONS = {"fp32": (torch.float32, "default"), "bf16": (torch.bfloat16, "default"),
+              "fp32-ieee": (torch.float32, "tf32-off")}
+
+
 
 
 def measure(height: int, width: int, rounds: int, device: torch.device) -> list[dict]:
@@ -39,17 +45,17 @@ def measure(height: int, width: int, rounds: int, device: torch.device) -> list[
     model = load_pretrained(device=device)
     left, right = (torch.randn(1, 3, height, width, device=device) for _ in range(2))
     rows = []
-    for dtype_name, dtype in DTYPES.items():
+    for dtype_name, (dtype, settings) in PRECISIONS.items():
         if not fast.bfloat16_supported(device) and dtype == torch.bfloat16:
             print(f"{device}: no bfloat16 convolutions, no bf16 rows", file=sys.stderr)
             continue
         baseline = None
-        left_outs = [n for n in REWRITES if dtype in fast._LOW_PRECISION or n not in LOW_PRECISION_ONLY]
+        left_outs = [name for name, (_, used) in REWRITES.items() if dtype_name in used]
         for left_out in (None, *left_outs, None):
-            patch = mock.patch.object(fast, left_out, REWRITES[left_out]) if left_out else contextlib.nullcontext()
+            patch = mock.patch.object(fast, left_out, REWRITES[left_out][0]) if left_out else contextlib.nullcontext()
             with patch:
                 model_fast = fast.optimize_for_inference(model, dtype=dtype)
-            with torch.inference_mode():
+            with torch.inference_mode(), precision(settings):
                 ms = median_ms(lambda: model_fast(left, right), rounds, warmup=5, device=device)
                 out = model_fast(left, right)
             baseline = out if baseline is None else baseline
@@ -88,7 +94,8 @@ def main() -> None:
     rows = measure(args.height, args.width, args.rounds, device)
     card = torch.cuda.get_device_name(device) if device.type == "cuda" else "CPU"
     header = (f"{card}, torch {torch.__version__}, {args.height}x{args.width}, batch 1, "
-              f"192 disparities, shipped weights, default precision; medians of {args.rounds} synchronised calls")
+              f"192 disparities, shipped weights (fp32-ieee: TF32 off, else default precision); "
+              f"medians of {args.rounds} synchronised calls")
     with atomic_output(args.out / "ablate_fast.json") as f:
         f.write(json.dumps({"header": header, "rows": rows}, indent=1).encode())
     table = markdown(rows, header)

@@ -24,7 +24,6 @@ and `pairs_per_s`.
 
 from __future__ import annotations
 
-import contextlib
 import functools
 import os
 
@@ -36,6 +35,7 @@ import dcvsm_ext
 from conftest import devices, synchronized
 from dcvsmnet import DCVSMNet
 from dcvsmnet.fast import bfloat16_supported, optimize_for_inference
+from latency_vs_resolution import precision  # beside this file
 
 HEIGHT, WIDTH = 384, 1248
 ROUNDS = {"cpu": 3, "cuda": 30}
@@ -58,20 +58,6 @@ def _cases():
             yield from (("cuda", "default", 4, impl) for impl in ("reference", "fast-fp32", "fast-bf16"))
             if COMPILE:
                 yield from (("cuda", "default", 1, impl) for impl in ("fast-fp32-compile", "fast-bf16-compile"))
-
-
-@contextlib.contextmanager
-def precision(name: str):
-    """PyTorch's default float32 settings, or TF32 off for cuDNN convolutions and for matmuls."""
-    before = torch.backends.cudnn.allow_tf32, torch.backends.cuda.matmul.allow_tf32
-    if name == "tf32-off":
-        torch.backends.cudnn.allow_tf32 = torch.backends.cuda.matmul.allow_tf32 = False
-    else:
-        torch.backends.cudnn.allow_tf32, torch.backends.cuda.matmul.allow_tf32 = True, False
-    try:
-        yield
-    finally:
-        torch.backends.cudnn.allow_tf32, torch.backends.cuda.matmul.allow_tf32 = before
 
 
 @functools.cache

@@ -4,8 +4,9 @@
 #   OUT=/tmp/gpu_out [PAIR=motorcycle.npz] bash benchmarks/gpu_fast.sh
 #
 # Builds the extension in place if it has no CUDA kernels yet, runs the CUDA tests of the fast path's
-# files, times benchmarks/bench_fast.py on cuda (reference vs fast float32 / bfloat16 at 384x1248:
-# batch 1 at default precision and with TF32 off, batch 4), counts the network's FLOPs against the card's
+# files, times the same-size 3x3 convolutions by Winograd against cuDNN with TF32 off
+# (benchmarks/bench_conv3x3.py), times benchmarks/bench_fast.py on cuda (reference vs fast float32 /
+# bfloat16 at 384x1248: batch 1 at default precision and with TF32 off, batch 4), counts the network's FLOPs against the card's
 # matrix-multiply rate (benchmarks/arithmetic_floor.py), leaves each rewrite out in turn
 # (benchmarks/ablate_fast.py), profiles the kernels (benchmarks/profile_fast.py), measures latency
 # against resolution and, with PAIR (the Motorcycle pair as an .npz, see motorcycle_vs_sgbm.py), the
@@ -42,8 +43,11 @@ stage() {  # stage NAME SECONDS COMMAND...: runs it with a time limit, its outpu
   echo "== $name: ${SECONDS}s"
 }
 stage tests 240 "$PY" -m pytest -q -m cuda -p no:cacheprovider -rfE tests/test_fast.py tests/test_ops_epilogue.py \
-  tests/test_ops_channels_last.py tests/test_train.py tests/test_procedural.py
+  tests/test_ops_winograd.py tests/test_ops_channels_last.py tests/test_train.py tests/test_procedural.py
 tail -2 "$R/tests.log"
+stage conv3x3 60 "$PY" -m pytest -q -p no:cacheprovider benchmarks/bench_conv3x3.py -k cuda \
+  --benchmark-columns=min,median,max --benchmark-json="$R/bench_conv3x3_cuda.json"
+grep -E "^test_" "$R/conv3x3.log"
 stage bench_fast 180 "$PY" -m pytest -q -p no:cacheprovider benchmarks/bench_fast.py -k cuda \
   --benchmark-columns=min,median,max --benchmark-json="$R/bench_fast_cuda.json"
 [ -f "$R/bench_fast_cuda.json" ] && "$PY" benchmarks/bench_fast.py "$R/bench_fast_cuda.json" | tee "$R/bench_fast_cuda.md"
@@ -51,7 +55,7 @@ stage floor 60 "$PY" benchmarks/arithmetic_floor.py --device cuda --json "$R/flo
 tail -7 "$R/floor.log"
 stage ablate 120 "$PY" benchmarks/ablate_fast.py --out "$R"
 [ -f "$R/ablate_fast.md" ] && cat "$R/ablate_fast.md"
-stage profile 90 "$PY" benchmarks/profile_fast.py --out "$R"
+stage profile 90 "$PY" benchmarks/profile_fast.py --out "$R" --dtypes fp32,fp32-ieee,bf16
 stage latency 90 "$PY" benchmarks/latency_vs_resolution.py --out "$R" --rounds 10
 [ -f "$R/latency_vs_resolution.md" ] && cat "$R/latency_vs_resolution.md"
 if [ -n "${PAIR:-}" ]; then

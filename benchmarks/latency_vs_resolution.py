@@ -12,6 +12,7 @@ OpenCV.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import pathlib
 import statistics
@@ -37,6 +38,20 @@ def _size(text: str) -> tuple[int, int]:
     if h <= 0 or w <= 0 or h % 32 or w % 32:
         raise argparse.ArgumentTypeError(f"height and width must be positive multiples of 32, got {text!r}")
     return h, w
+
+
+@contextlib.contextmanager
+def precision(name: str):
+    """PyTorch's default float32 settings ("default": TF32 on for cuDNN's convolutions, off for matmuls),
+    or "tf32-off": off for both."""
+    if name not in ("default", "tf32-off"):
+        raise ValueError(f"precision must be 'default' or 'tf32-off', got {name!r}")
+    before = torch.backends.cudnn.allow_tf32, torch.backends.cuda.matmul.allow_tf32
+    torch.backends.cudnn.allow_tf32, torch.backends.cuda.matmul.allow_tf32 = name == "default", False
+    try:
+        yield
+    finally:
+        torch.backends.cudnn.allow_tf32, torch.backends.cuda.matmul.allow_tf32 = before
 
 
 def median_ms(fn, rounds: int, warmup: int, device: torch.device) -> float:

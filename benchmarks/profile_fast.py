@@ -1,6 +1,6 @@
 """Where the fast path's GPU time goes: a kernel profile of one forward at 384x1248, batch 1.
 
-    python benchmarks/profile_fast.py --out DIR [--dtypes fp32,bf16] [--height 384 --width 1248]
+    python benchmarks/profile_fast.py --out DIR [--dtypes fp32,fp32-ieee,bf16] [--height 384 --width 1248]
 
 For each precision: `optimize_for_inference(model, dtype=..., cuda_graphs=False)` (the same kernels
 a graph replays, launched eagerly so the profiler sees each one), three warm-up calls, then
@@ -23,12 +23,13 @@ import torch
 from dcvsmnet import DCVSMNet
 from dcvsmnet.fast import optimize_for_inference
 from dcvsmnet.io import atomic_output
-from latency_vs_resolution import median_ms  # beside this file
+from latency_vs_resolution import median_ms, precision  # beside this file
 
 CALLS = 5
 # First match wins; names are cuDNN / cuBLAS / ATen / our kernels' (csrc/cuda).
 CATEGORIES = [
     ("layout copies", r"nchwToNhwc|nhwcToNchw|transpose|permute|copy|Copy"),
+    ("winograd transforms", r"filter_transform_kernel|input_transform_kernel|output_transform_kernel"),
     ("convolution", r"conv|Conv|xmma|implicit|gemm|Gemm|sm80|sm90|cutlass|cudnn|wgrad|dgrad|fprop"),
     ("cost volumes", r"gwc|correlation|concat_volume|subtract"),
     ("top-k, upsampling", r"topk|context_upsample|upsample"),
@@ -36,9 +37,12 @@ CATEGORIES = [
     ("reductions", r"reduce|Reduce|softmax|sum"),
     ("interpolation", r"interp|bilinear|nearest|grid"),
 ]
-DTYPES = {"fp32": torch.float32, "bf16": torch.bfloat16, "fp16": torch.float16}
-# The innermost ATen ops of a convolution on CUDA: their device time is that of their own kernels.
-CONVOLUTION_OPS = ("aten::cudnn_convolution", "aten::cudnn_convolution_transpose")
+# name -> (dtype, precision settings); "fp32-ieee": float32 with TF32 off (convolutions and matmuls)
+DTYPES = {"fp32": (torch.float32, "default"), "fp32-ieee": (torch.float32, "tf32-off"),
+          "bf16": (torch.bfloat16, "default"), "fp16": (torch.float16, "default")}
+# The innermost ops of a convolution on CUDA: their device time is that of their own kernels (for
+# conv3x3_winograd: its transforms and its batched product).
+CONVOLUTION_OPS = ("aten::cudnn_convolution", "aten::cudnn_convolution_transpose", "dcvsm_ext::conv3x3_winograd")
 
 
 def _category(name: str) -> str:
@@ -79,7 +83,7 @@ def profile(fast, left, right) -> dict:
 def convolution_calls(prof, time_us, calls: int = CALLS, most: int = 30) -> list[dict]:
     """The convolution calls of a profile grouped by op and input shapes, the most expensive first:
     [{"us": time per forward, "calls": per forward, "op", "shapes": input, weight}]."""
-    rows = [{"us": time_us(e) / calls, "calls": e.count // calls, "op": e.key.replace("aten::cudnn_", ""),
+    rows = [{"us": time_us(e) / calls, "calls": e.count // calls, "op": e.key.split("::")[-1].replace("cudnn_", ""),
              "shapes": " ".join(str(list(shape)) for shape in e.input_shapes[:2])}
             for e in prof.key_averages(group_by_input_shape=True) if e.key in CONVOLUTION_OPS]
     return sorted(rows, key=lambda r: -r["us"])[:most]
@@ -115,7 +119,8 @@ def _write(path: pathlib.Path, text: str) -> None:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", type=pathlib.Path, required=True)
-    parser.add_argument("--dtypes", default="fp32,bf16", type=_dtype_list, help="comma-separated: fp32, bf16, fp16")
+    parser.add_argument("--dtypes", default="fp32,bf16", type=_dtype_list,
+                        help="comma-separated: fp32, fp32-ieee (TF32 off), bf16, fp16")
     parser.add_argument("--height", type=int, default=384)
     parser.add_argument("--width", type=int, default=1248)
     args = parser.parse_args()
@@ -128,10 +133,12 @@ def main() -> None:
     results = {"card": torch.cuda.get_device_name(), "torch": torch.__version__,
                "size": f"{args.height}x{args.width}"}
     for name in args.dtypes:
-        eager = optimize_for_inference(model, dtype=DTYPES[name], cuda_graphs=False)
-        result = profile(eager, left, right)
-        graphed = optimize_for_inference(model, dtype=DTYPES[name])
-        result["graph_replay_ms"] = median_ms(lambda: graphed(left, right), 30, 3, torch.device("cuda"))
+        dtype, settings = DTYPES[name]
+        with precision(settings):
+            eager = optimize_for_inference(model, dtype=dtype, cuda_graphs=False)
+            result = profile(eager, left, right)
+            graphed = optimize_for_inference(model, dtype=dtype)
+            result["graph_replay_ms"] = median_ms(lambda: graphed(left, right), 30, 3, torch.device("cuda"))
         results[name] = result
         text = report(f"fast {name}, {results['size']}, {results['card']}", result)
         _write(args.out / f"profile_{name}.txt", text)

@@ -1,5 +1,6 @@
-// Schema of conv3x3_winograd; its kernel is in cpu/conv3x3_winograd_kernel.cpp (CPU only: on CUDA,
-// cuDNN picks its own algorithms). Its backward is made of torch ops (dcvsm_ext/_registrations.py).
+// Schema of conv3x3_winograd; its kernels are in cpu/conv3x3_winograd_kernel.cpp and
+// cuda/conv3x3_winograd_kernel.cu (the algorithm: winograd.h). Its backward is made of torch ops
+// (dcvsm_ext/_registrations.py).
 #include <torch/library.h>
 
 TORCH_LIBRARY_FRAGMENT(dcvsm_ext, m) {

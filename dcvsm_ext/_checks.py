@@ -104,12 +104,14 @@ def check_slope(negative_slope) -> None:
 
 
 def check_conv3x3(x, weight, bias, residual, negative_slope, dilation) -> None:
-    """x: Tensor[B, C, H, W] on the CPU; weight: Tensor[K, C, 3, 3]; bias: Tensor[K]; residual: None or
-    Tensor[B, K, H, W]; negative_slope: None or >= 0; dilation >= 1."""
+    """x: Tensor[B, C, H, W], float32 or float64, on the CPU or a CUDA device; weight: Tensor[K, C, 3, 3];
+    bias: Tensor[K]; residual: None or Tensor[B, K, H, W]; negative_slope: None or >= 0; dilation >= 1."""
     check_tensor("x", x, 4)
-    if x.device.type != "cpu":
-        raise ValueError(f"conv3x3_winograd runs on the CPU only (on CUDA cuDNN picks its own algorithms), "
-                         f"got x on {x.device}")
+    if x.device.type not in ("cpu", "cuda"):
+        raise ValueError(f"conv3x3_winograd runs on the CPU and on CUDA devices, got x on {x.device}")
+    if x.dtype not in (torch.float32, torch.float64):
+        raise TypeError(f"conv3x3_winograd takes float32 or float64 (16-bit types lose too much in the "
+                        f"transforms), got x of {x.dtype}")
     check_tensor("weight", weight, 4)
     check_same("x", x, "weight", weight)
     if x.shape[1] < 1 or tuple(weight.shape[1:]) != (x.shape[1], 3, 3):

@@ -98,9 +98,11 @@ def conv3x3_winograd(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor, 
     """A 3x3 convolution (stride 1, padding = dilation, so the output is x's size) and its epilogue, by
     Winograd's F(4x4, 3x3), which does a quarter of direct convolution's multiply-adds:
     act(conv2d(x, weight, padding=dilation, dilation=dilation) + bias[k] + residual), act as in
-    `conv_epilogue`. CPU only (float32, float64); made for inference, but differentiable (its backward is
-    PyTorch's convolution backward). The transforms round differently from direct convolution: float32
-    results are ~5e-6 relative from exact (direct convolution's ~1e-6; float64: ~1e-14).
+    `conv_epilogue`. CPU and CUDA, float32 and float64; on CUDA its products are IEEE float32 whatever the
+    TF32 switches say (it is for float32 at full precision: with TF32 on, cuDNN is faster). Made for
+    inference, but differentiable (its backward is PyTorch's convolution backward). The transforms round
+    differently from direct convolution: float32 results are ~5e-6 relative from exact (direct
+    convolution's ~1e-6; float64: ~1e-14).
 
     x: Tensor[B, C, H, W]; weight: Tensor[K, C, 3, 3]; bias: Tensor[K]; residual: None or Tensor[B, K, H, W]
     -> Tensor[B, K, H, W], channels-last (NHWC; an NHWC x is read without a copy).

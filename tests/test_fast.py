@@ -258,6 +258,43 @@ def test_the_cuda_rewrites_compose(variant):
     torch.testing.assert_close(_eager(net, left, right), _eager(model, left, right), rtol=0, atol=1e-9)
 
 
+@pytest.fixture
+def conv_precision():
+    """Sets cuDNN's float32 convolution precision ("tf32" or "ieee") for the test, restored after."""
+    conv = torch.backends.cudnn.conv
+    before = conv.fp32_precision
+
+    def set_to(value: str) -> None:
+        conv.fp32_precision = value
+
+    yield set_to
+    conv.fp32_precision = before
+
+
+def test_the_cuda_float32_rewrites_use_winograd_only_with_tf32_off(monkeypatch, conv_precision):
+    """The CUDA float32 sequence, run here on the CPU: its 57 same-size 3x3 convolutions go to
+    conv3x3_winograd while cuDNN's float32 convolutions are IEEE, to cuDNN (here: the CPU's) while TF32
+    is on, and either way the disparity is the eager network's up to float32 rounding."""
+    model = _model(seed=24)
+    left, right = (t.contiguous(memory_format=torch.channels_last) for t in _images(1, 64, 128, seed=25))
+    net = copy.deepcopy(model)
+    _transform(net, "cuda", torch.float32, channels_last=True)
+    assert sum(m.winograd for m in net.modules() if isinstance(m, _ConvEpilogue)) == 57
+    calls = []
+    winograd = dcvsmnet.fast.dcvsm_ext.conv3x3_winograd
+    monkeypatch.setattr(dcvsmnet.fast.dcvsm_ext, "conv3x3_winograd", lambda *a: calls.append(1) or winograd(*a))
+    expected = _eager(model, left, right)
+    for precision, winograd_calls in (("tf32", 0), ("ieee", 57)):
+        conv_precision(precision)
+        calls.clear()
+        error = (_eager(net, left, right) - expected).abs()
+        assert len(calls) == winograd_calls
+        assert error.median() < 1e-5 and (error < 1e-4).float().mean() > 0.99, (precision, error.median())
+    nchw = copy.deepcopy(model)
+    _transform(nchw, "cuda", torch.float32, channels_last=False)
+    assert not any(m.winograd for m in nchw.modules() if isinstance(m, _ConvEpilogue))
+
+
 def test_the_cuda_bfloat16_rewrites_keep_three_convolutions_in_float32():
     """The module tree the CUDA bf16 path builds (built here on the CPU, not run): the transposed
     16 -> 1 convolutions are plain phase ones by then, so only the two stems (20 -> 8, 1 -> 8) and the

@@ -1,7 +1,8 @@
 """conv3x3_winograd (a 3x3 convolution by Winograd's F(4x4, 3x3), with conv_epilogue's bias, residual and
 activation) against its reference, direct convolution: float64 to ~1e-12, float32 to the transforms'
 rounding; tiles cut by the image edge, dilation, the layouts it takes and returns, threads, gradients,
-opcheck, torch.compile, and its argument checks. CPU only (on CUDA cuDNN picks its own algorithms)."""
+opcheck, torch.compile, and its argument checks; on CUDA also IEEE float32 with the TF32 switches on, and
+CUDA-graph capture."""
 
 import pytest
 import torch
@@ -10,8 +11,12 @@ from hypothesis import given, settings, strategies as st
 import dcvsm_ext
 from dcvsm_ext import reference
 
+from conftest import devices
 
-def inputs(shape, out_channels, dtype, seed, residual=True, layout="contiguous"):
+CUDA = devices()[1:]  # the "cuda" parameter, which skips itself without a GPU
+
+
+def inputs(shape, out_channels, dtype, seed, residual=True, layout="contiguous", device="cpu"):
     b, c, h, w = shape
     gen = torch.Generator().manual_seed(seed)
     x = torch.randn(shape, dtype=torch.float64, generator=gen)
@@ -24,7 +29,7 @@ def inputs(shape, out_channels, dtype, seed, residual=True, layout="contiguous")
         x = x.contiguous(memory_format=torch.channels_last)
     elif layout == "strided":  # every other column of a wider tensor: neither layout
         x = torch.cat((x, x), dim=-1)[..., ::2]
-    return x, weight, bias, res
+    return tuple(None if t is None else t.to(device) for t in (x, weight, bias, res))
 
 
 @st.composite
@@ -35,29 +40,69 @@ def cases(draw):
             draw(st.booleans()), draw(st.integers(0, 2**31 - 1)))
 
 
+@pytest.mark.parametrize("device", devices())
 @settings(max_examples=80, deadline=None, database=None)
 @given(case=cases())
-def test_matches_direct_convolution(case):
+def test_matches_direct_convolution(device, case):
     """Any size (tiles cut by the edges, images smaller than a tile), dilation 1-3, any layout."""
     shape, out_channels, dilation, layout, slope, with_residual, seed = case
-    x, weight, bias, residual = inputs(shape, out_channels, torch.float64, seed, with_residual, layout)
+    x, weight, bias, residual = inputs(shape, out_channels, torch.float64, seed, with_residual, layout, device)
     out = dcvsm_ext.conv3x3_winograd(x, weight, bias, residual, slope, dilation)
     expected = reference.conv3x3_winograd(x, weight, bias, residual, slope, dilation)
     assert out.shape == expected.shape and out.is_contiguous(memory_format=torch.channels_last)
     torch.testing.assert_close(out, expected, rtol=1e-12, atol=1e-12)
 
 
-@pytest.mark.parametrize("channels, out_channels, size, dilation", [
-    (32, 32, (37, 61), 1), (64, 64, (24, 78), 1), (128, 128, (24, 78), 2), (320, 128, (12, 40), 1)])
-def test_float32_error_is_the_transforms_rounding(channels, out_channels, size, dilation):
+LAYERS = [(32, 32, (37, 61), 1), (64, 64, (24, 78), 1), (128, 128, (24, 78), 2), (320, 128, (12, 40), 1)]
+
+
+def float32_relative_error(channels, out_channels, size, dilation, device):
+    x, weight, bias, residual = inputs((2, channels, *size), out_channels, torch.float64, channels, device=device)
+    expected = reference.conv3x3_winograd(x, weight, bias, residual, 0.01, dilation)
+    out = dcvsm_ext.conv3x3_winograd(x.float(), weight.float(), bias.float(), residual.float(), 0.01, dilation)
+    return ((out.double() - expected).abs().max() / expected.abs().max()).item()
+
+
+@pytest.mark.parametrize("device", devices())
+@pytest.mark.parametrize("channels, out_channels, size, dilation", LAYERS)
+def test_float32_error_is_the_transforms_rounding(channels, out_channels, size, dilation, device):
     """The feature extractor's layer shapes, against float64: the transforms scale values by up to ~100,
     so float32 results are a few ulps of that further off than direct convolution's (measured: a
     relative error of 4-7e-6 against oneDNN's 0.5-1.2e-6 on an AVX2 EPYC)."""
-    x, weight, bias, residual = inputs((2, channels, *size), out_channels, torch.float64, seed=channels)
-    expected = reference.conv3x3_winograd(x, weight, bias, residual, 0.01, dilation)
-    out = dcvsm_ext.conv3x3_winograd(x.float(), weight.float(), bias.float(), residual.float(), 0.01, dilation)
-    relative = (out.double() - expected).abs().max() / expected.abs().max()
+    relative = float32_relative_error(channels, out_channels, size, dilation, device)
     assert relative < 2e-5, relative
+
+
+@pytest.mark.parametrize("device", CUDA)
+def test_cuda_products_stay_ieee_with_tf32_on(device):
+    """With TF32 allowed for matmuls and convolutions the op's products still run in IEEE float32 (TF32
+    would be ~1e-3 relative off here)."""
+    before = torch.backends.cuda.matmul.allow_tf32, torch.backends.cudnn.allow_tf32
+    try:
+        torch.backends.cuda.matmul.allow_tf32 = torch.backends.cudnn.allow_tf32 = True
+        relative = float32_relative_error(*LAYERS[2], device)
+    finally:
+        torch.backends.cuda.matmul.allow_tf32, torch.backends.cudnn.allow_tf32 = before
+    assert relative < 2e-5, relative
+
+
+@pytest.mark.parametrize("device", CUDA)
+def test_cuda_graph_replays_the_op(device):
+    x, weight, bias, residual = inputs((2, 8, 20, 30), 16, torch.float32, seed=8, device=device)
+    eager = dcvsm_ext.conv3x3_winograd(x, weight, bias, residual, 0.1, 2)
+    stream = torch.cuda.Stream()
+    stream.wait_stream(torch.cuda.current_stream())
+    with torch.cuda.stream(stream):  # warm-up (cuBLAS's first call) off the capture
+        dcvsm_ext.conv3x3_winograd(x, weight, bias, residual, 0.1, 2)
+    torch.cuda.current_stream().wait_stream(stream)
+    graph = torch.cuda.CUDAGraph()
+    with torch.cuda.graph(graph):
+        out = dcvsm_ext.conv3x3_winograd(x, weight, bias, residual, 0.1, 2)
+    x.mul_(-1)
+    graph.replay()
+    # cuBLAS may pick another split of the sums inside a capture: rounding only.
+    torch.testing.assert_close(out, dcvsm_ext.conv3x3_winograd(x, weight, bias, residual, 0.1, 2), rtol=1e-5, atol=1e-5)
+    assert not torch.equal(out, eager)
 
 
 def test_threads_split_the_tiles():
@@ -73,11 +118,13 @@ def test_threads_split_the_tiles():
         torch.set_num_threads(threads)
 
 
-def test_activation_edge_values():
+@pytest.mark.parametrize("device", devices())
+def test_activation_edge_values(device):
     """ReLU gives 0 at -inf and keeps NaN, as conv_epilogue and torch do; the residual is added before it."""
-    x = torch.zeros(1, 1, 4, 4)
-    weight, bias = torch.zeros(3, 1, 3, 3), torch.zeros(3)
-    residual = torch.tensor([-float("inf"), float("nan"), -2.0]).view(1, 3, 1, 1).expand(1, 3, 4, 4).contiguous()
+    x = torch.zeros(1, 1, 4, 4, device=device)
+    weight, bias = torch.zeros(3, 1, 3, 3, device=device), torch.zeros(3, device=device)
+    residual = torch.tensor([-float("inf"), float("nan"), -2.0], device=device).view(1, 3, 1, 1).expand(1, 3, 4, 4)
+    residual = residual.contiguous()
     relu = dcvsm_ext.conv3x3_winograd(x, weight, bias, residual, 0.0)
     assert (relu[0, 0] == 0).all() and relu[0, 1].isnan().all() and (relu[0, 2] == 0).all()
     leaky = dcvsm_ext.conv3x3_winograd(x, weight, bias, residual, 0.5)
@@ -86,16 +133,18 @@ def test_activation_edge_values():
                                equal_nan=True)
 
 
+@pytest.mark.parametrize("device", devices())
 @pytest.mark.parametrize("slope", [None, 0.1])
 @pytest.mark.parametrize("with_residual", [False, True])
-def test_gradients(slope, with_residual):
-    x, weight, bias, residual = inputs((1, 3, 6, 7), 2, torch.float64, seed=4, residual=with_residual)
+def test_gradients(slope, with_residual, device):
+    x, weight, bias, residual = inputs((1, 3, 6, 7), 2, torch.float64, seed=4, residual=with_residual, device=device)
     args = [t.requires_grad_() for t in (x, weight, bias)] + [residual.requires_grad_() if with_residual else None]
     assert torch.autograd.gradcheck(lambda *a: dcvsm_ext.conv3x3_winograd(*a, slope, 2), args)
 
 
-def test_opcheck_and_compile():
-    x, weight, bias, residual = inputs((1, 4, 9, 10), 3, torch.float32, seed=5)
+@pytest.mark.parametrize("device", devices())
+def test_opcheck_and_compile(device):
+    x, weight, bias, residual = inputs((1, 4, 9, 10), 3, torch.float32, seed=5, device=device)
     torch.library.opcheck(torch.ops.dcvsm_ext.conv3x3_winograd.default, (x, weight, bias, residual, 0.1, 1))
     torch.library.opcheck(torch.ops.dcvsm_ext.conv3x3_winograd.default, (x.double(), weight.double(),
                                                                           bias.double(), None, None, 2))
@@ -117,7 +166,7 @@ x4, w4, b4, r4 = inputs((1, 4, 5, 6), 3, torch.float32, seed=6)
     ((x4, w4, b4, None, -0.1), ValueError, "negative_slope must be >= 0"),
     ((x4, w4, b4, None, None, 0), ValueError, "dilation must be >= 1"),
     ((x4, w4, b4, None, None, 1.5), TypeError, "dilation must be an int"),
-    ((x4.to("meta"), w4.to("meta"), b4.to("meta")), ValueError, "runs on the CPU only"),
+    ((x4.to("meta"), w4.to("meta"), b4.to("meta")), ValueError, "runs on the CPU and on CUDA devices"),
 ])
 @pytest.mark.parametrize("impl", [dcvsm_ext, reference], ids=["ext", "reference"])
 def test_bad_arguments_fail_clearly(impl, args, error, match):
@@ -133,3 +182,15 @@ def test_raw_op_checks_its_arguments():
         torch.ops.dcvsm_ext.conv3x3_winograd(x4, w4, b4, r4[:, :, :2], None, 1)
     with pytest.raises(ValueError, match="dilation must be >= 1"):
         torch.ops.dcvsm_ext.conv3x3_winograd(x4, w4, b4, None, None, 0)
+
+
+@pytest.mark.parametrize("device", CUDA)
+@pytest.mark.parametrize("impl", [dcvsm_ext, reference], ids=["ext", "reference"])
+def test_bad_arguments_fail_clearly_on_cuda(impl, device):
+    x, w, b = (t.to(device) for t in (x4, w4, b4))
+    with pytest.raises(TypeError, match="takes float32 or float64"):
+        impl.conv3x3_winograd(x.half(), w.half(), b.half())
+    with pytest.raises(ValueError, match="x and weight must be on the same device"):
+        impl.conv3x3_winograd(x, w.cpu(), b)
+    with pytest.raises(ValueError, match="inputs must be on one device"):
+        torch.ops.dcvsm_ext.conv3x3_winograd(x, w, b.cpu(), None, None, 1)

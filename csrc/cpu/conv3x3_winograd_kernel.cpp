@@ -1,55 +1,37 @@
-// conv3x3_winograd on the CPU: out = act(conv2d(x, weight, padding=dilation, dilation=dilation) + bias[k]
-// (+ residual)), stride 1, by Winograd's minimal filtering F(4x4, 3x3) (Lavin & Gray, 2016): each 4x4
-// output tile costs 36 multiplications per (input, output) channel pair instead of 144, so a 3x3
-// convolution does a quarter of direct convolution's multiply-adds, as 36 matrix products.
-//
-// Layout: NHWC in and out (channels are the vectorised inner loop of both transforms). A dilated
-// convolution is d*d ordinary ones on the interleaved sub-grids of rows and columns of one phase (y mod d,
-// x mod d), so tiles are taken per phase with stride d. Tiles go in blocks small enough that a block's
-// transformed input and products stay in cache:
-//   V[p][tile][c] = (B^T d B)[p]   (input transform of the tile's 6x6 patch d; p = 6*row + column)
-//   M[p]          = V[p] @ U[p]    (U[p][c][k] = (G g G^T)[p], transformed once per call; one bmm a block)
-//   out tile      = A^T M A        (then bias, residual, activation, in conv_epilogue's order)
-// Rounding differs from direct convolution (the transforms scale values by up to ~100): float32 results
-// are 4-7e-6 relative from exact, direct convolution's 0.5-1.2e-6 (tests/test_ops_winograd.py).
+// conv3x3_winograd on the CPU (the algorithm: ../winograd.h). Layout: NHWC in and out (channels are the
+// vectorised inner loop of both transforms). Tiles go in blocks small enough that a block's transformed
+// input and products stay in cache; each block's 36 products are one bmm.
 #include <ATen/Parallel.h>
 #include <torch/library.h>
 
 #include <algorithm>
 #include <vector>
 
-#include "../checks.h"
+#include "../winograd.h"
 #include "cpu_utils.h"
 #include "epilogue_row.h"
 
 namespace dcvsm_ext {
 namespace {
 
-constexpr int64_t kTile = 4;           // outputs per tile side
-constexpr int64_t kPatch = 6;          // inputs per tile side: kTile + 3 - 1
-constexpr int64_t kPoints = 36;        // kPatch * kPatch
-constexpr int64_t kBlockTiles = 96;    // tiles per block (the gemms' n)
+using namespace winograd;
+
+constexpr int64_t kBlockTiles = 96;  // tiles per block (the gemms' n)
 
 // U[p][c][k] = (G g G^T)[p] for the filter g = weight[k][c], computed in double.
 template <typename T>
 void transform_weights(const T* weight, T* u, int64_t K, int64_t C) {
-  static constexpr double G[6][3] = {{1.0 / 4, 0, 0},
-                                     {-1.0 / 6, -1.0 / 6, -1.0 / 6},
-                                     {-1.0 / 6, 1.0 / 6, -1.0 / 6},
-                                     {1.0 / 24, 1.0 / 12, 1.0 / 6},
-                                     {1.0 / 24, -1.0 / 12, 1.0 / 6},
-                                     {0, 0, 1}};
   at::parallel_for(0, K * C, 64, [&](int64_t begin, int64_t end) {
     for (int64_t kc = begin; kc < end; ++kc) {
       const int64_t k = kc / C, c = kc % C;
       const T* g = weight + kc * 9;
-      double gg[6][3];  // G g
-      for (int i = 0; i < 6; ++i)
-        for (int j = 0; j < 3; ++j) gg[i][j] = G[i][0] * g[j] + G[i][1] * g[3 + j] + G[i][2] * g[6 + j];
-      for (int i = 0; i < 6; ++i)
-        for (int j = 0; j < 6; ++j)
-          u[((i * 6 + j) * C + c) * K + k] =
-              static_cast<T>(gg[i][0] * G[j][0] + gg[i][1] * G[j][1] + gg[i][2] * G[j][2]);
+      double gg[3][6];  // G g: gg[j] is G applied to the filter's column j
+      for (int j = 0; j < 3; ++j) filter_1d(g[j], g[3 + j], g[6 + j], gg[j]);
+      for (int i = 0; i < 6; ++i) {
+        double row[6];  // (G g G^T)[i][*]
+        filter_1d(gg[0][i], gg[1][i], gg[2][i], row);
+        for (int j = 0; j < 6; ++j) u[((i * 6 + j) * C + c) * K + k] = static_cast<T>(row[j]);
+      }
     }
   });
 }
@@ -62,15 +44,8 @@ DCVSM_SIMD_CLONES void input_rows(const T* const* in, T* out, int64_t out_stride
   T *r0 = out, *r1 = out + out_stride, *r2 = r1 + out_stride, *r3 = r2 + out_stride, *r4 = r3 + out_stride,
     *r5 = r4 + out_stride;
 #pragma omp simd
-  for (int64_t c = 0; c < n; ++c) {
-    const T a = d1[c], b = d2[c], e = d3[c], f = d4[c];
-    r0[c] = T(4) * d0[c] - T(5) * b + f;
-    r1[c] = -T(4) * (a + b) + e + f;
-    r2[c] = T(4) * (a - b) - e + f;
-    r3[c] = T(2) * (e - a) - b + f;
-    r4[c] = T(2) * (a - e) - b + f;
-    r5[c] = T(4) * a - T(5) * e + d5[c];
-  }
+  for (int64_t c = 0; c < n; ++c)
+    input_1d(d0[c], d1[c], d2[c], d3[c], d4[c], d5[c], r0[c], r1[c], r2[c], r3[c], r4[c], r5[c]);
 }
 
 // A^T applied to six rows of n values each: four result rows.
@@ -79,32 +54,8 @@ DCVSM_SIMD_CLONES void output_rows(const T* const* in, T* const* out, int64_t n)
   const T *m0 = in[0], *m1 = in[1], *m2 = in[2], *m3 = in[3], *m4 = in[4], *m5 = in[5];
   T *s0 = out[0], *s1 = out[1], *s2 = out[2], *s3 = out[3];
 #pragma omp simd
-  for (int64_t c = 0; c < n; ++c) {
-    const T p = m1[c] + m2[c], q = m1[c] - m2[c], r = m3[c] + m4[c], t = m3[c] - m4[c];
-    s0[c] = m0[c] + p + r;
-    s1[c] = q + T(2) * t;
-    s2[c] = p + T(4) * r;
-    s3[c] = q + T(8) * t + m5[c];
-  }
-}
-
-struct Geometry {
-  int64_t N, C, K, H, W, d, tiles_y, tiles_x, tiles;
-};
-
-// Tile `index` of the image n, phase (py, px), tile row ty and column tx within that phase's sub-grid.
-struct Tile {
-  int64_t n, py, px, ty, tx;
-};
-
-inline Tile tile_at(const Geometry& g, int64_t index) {
-  Tile t;
-  t.tx = index % g.tiles_x;
-  t.ty = (index /= g.tiles_x) % g.tiles_y;
-  t.px = (index /= g.tiles_y) % g.d;
-  t.py = (index /= g.d) % g.d;
-  t.n = index / g.d;
-  return t;
+  for (int64_t c = 0; c < n; ++c)
+    output_1d(m0[c], m1[c], m2[c], m3[c], m4[c], m5[c], s0[c], s1[c], s2[c], s3[c]);
 }
 
 template <typename T, bool kResidual, bool kAct>
@@ -181,38 +132,14 @@ void winograd(const Geometry& g, const T* x, const at::Tensor& u_all, const T* b
 at::Tensor conv3x3_winograd(const at::Tensor& x_in, const at::Tensor& weight_in, const at::Tensor& bias_in,
                             const c10::optional<at::Tensor>& residual_in, c10::optional<double> negative_slope,
                             int64_t dilation) {
-  constexpr const char* op = "conv3x3_winograd";
-  check_floating(op, "x", x_in, 4);
-  check_floating(op, "weight", weight_in, 4);
-  check_floating(op, "bias", bias_in, 1);
-  check_same_device_dtype(op, x_in, weight_in);
-  check_same_device_dtype(op, x_in, bias_in);
-  TORCH_CHECK_TYPE(x_in.scalar_type() == at::kFloat || x_in.scalar_type() == at::kDouble, op,
-                   ": x must be float32 or float64, got ", x_in.scalar_type());
-  const int64_t N = x_in.size(0), C = x_in.size(1), H = x_in.size(2), W = x_in.size(3), K = weight_in.size(0);
-  TORCH_CHECK_VALUE(weight_in.size(1) == C && weight_in.size(2) == 3 && weight_in.size(3) == 3, op,
-                    ": weight must be [K, ", C, ", 3, 3], got ", weight_in.sizes());
-  TORCH_CHECK_VALUE(bias_in.size(0) == K, op, ": bias must have ", K, " elements, got ", bias_in.size(0));
-  TORCH_CHECK_VALUE(dilation >= 1, op, ": dilation must be >= 1, got ", dilation);
-  TORCH_CHECK_VALUE(!negative_slope.has_value() || *negative_slope >= 0, op, ": negative_slope must be >= 0, got ",
-                    negative_slope.value_or(0));
-  if (residual_in.has_value()) {
-    check_same_device_dtype(op, x_in, *residual_in);
-    TORCH_CHECK_VALUE(residual_in->sizes() == at::IntArrayRef({N, K, H, W}), op, ": residual must be [", N, ", ", K,
-                      ", ", H, ", ", W, "], got ", residual_in->sizes());
-  }
-  TORCH_CHECK_VALUE(C >= 1, op, ": x must have at least one channel");
+  const Geometry g = geometry("conv3x3_winograd", x_in, weight_in, bias_in, residual_in, negative_slope, dilation);
+  const int64_t N = g.N, C = g.C, K = g.K, H = g.H, W = g.W;
   const auto nhwc = at::MemoryFormat::ChannelsLast;
   auto out = cpu::empty_output({N, H, W, K}, x_in.options()).permute({0, 3, 1, 2});  // NCHW, channels-last
   if (out.numel() == 0) return out;
   const auto x = x_in.contiguous(nhwc), weight = weight_in.contiguous(), bias = bias_in.contiguous();
   const auto residual = residual_in.has_value() ? residual_in->contiguous(nhwc) : at::Tensor();
-  Geometry g{N, C, K, H, W, dilation, 0, 0, 0};
-  const int64_t phase_h = (H + dilation - 1) / dilation, phase_w = (W + dilation - 1) / dilation;
-  g.tiles_y = (phase_h + kTile - 1) / kTile;
-  g.tiles_x = (phase_w + kTile - 1) / kTile;
-  g.tiles = N * dilation * dilation * g.tiles_y * g.tiles_x;
-  AT_DISPATCH_FLOATING_TYPES(x.scalar_type(), op, [&] {
+  AT_DISPATCH_FLOATING_TYPES(x.scalar_type(), "conv3x3_winograd", [&] {
     auto u = at::empty({kPoints, C, K}, weight.options());
     transform_weights(weight.const_data_ptr<scalar_t>(), u.mutable_data_ptr<scalar_t>(), K, C);
     const auto slope = static_cast<scalar_t>(negative_slope.value_or(0.0));

@@ -10,7 +10,9 @@ What it changes, in a deep copy (the model passed in is left as it is):
   (launch overhead gone); each convolution's bias, activation and residual sum in one pass
   (`dcvsm_ext.conv_epilogue`); CPU: every convolution on oneDNN (`DCVSMNet.use_onednn`), with its bias
   and activation applied inside the oneDNN call, except in float32 the same-size 3x3 2-D ones, which run
-  by Winograd's algorithm (`dcvsm_ext.conv3x3_winograd`, a quarter of the multiply-adds);
+  by Winograd's algorithm (`dcvsm_ext.conv3x3_winograd`, a quarter of the multiply-adds); the same on
+  CUDA in float32 while TF32 is off for convolutions (IEEE float32 convolutions are compute-bound; with
+  TF32 on, cuDNN's tensor-core kernels are faster);
 - each hourglass's 16 -> 1 transposed convolution as an equivalent plain one (`_phase_conv`);
 - optionally bfloat16 (CUDA and CPU with AMX / avx512-bf16) or float16 (CUDA) convolutions under
   autocast, with the top-k regression and the upsampling kept in float32; on CUDA the odd-channel
@@ -315,9 +317,12 @@ class _ConvEpilogue(nn.Module):
         super().__init__()
         assert conv.bias is not None and conv.padding_mode == "zeros", conv
         self.conv, self.negative_slope = conv, negative_slope  # None: no activation; 0.0: ReLU
+        self.winograd = False  # set by `_use_winograd_on_cuda`
 
     def forward(self, x: torch.Tensor, residual: torch.Tensor | None = None) -> torch.Tensor:
         c = self.conv
+        if self.winograd and x.dtype == c.weight.dtype == torch.float32 and not _tf32_convolutions():
+            return dcvsm_ext.conv3x3_winograd(x, c.weight, c.bias, residual, self.negative_slope, c.dilation[0])
         if c.transposed:
             transposed = {4: F.conv_transpose2d, 5: F.conv_transpose3d}[c.weight.dim()]
             y = transposed(x, c.weight, None, c.stride, c.padding, c.output_padding, c.groups, c.dilation)
@@ -339,6 +344,14 @@ def _fuse_conv_epilogues(net: nn.Module) -> None:
         return None
 
     _replace_children(net, fused)
+
+
+def _use_winograd_on_cuda(net: nn.Module) -> None:
+    """In place: every `_ConvEpilogue` whose convolution `_winograd_applies` runs by Winograd's algorithm
+    in float32 while TF32 is off for convolutions."""
+    for m in net.modules():
+        if isinstance(m, _ConvEpilogue) and _winograd_applies(m.conv):
+            m.winograd = True
 
 
 # ---- CUDA, 16 bits: the few convolutions that are faster in float32 -------------------------------
@@ -422,6 +435,14 @@ def _precision_state() -> tuple:
     else:
         tf32 = (cudnn.allow_tf32,)
     return (*tf32, cudnn.enabled, cudnn.deterministic)
+
+
+def _tf32_convolutions() -> bool:
+    """Whether cuDNN may run float32 convolutions in TF32 now (PyTorch's default: yes)."""
+    conv = getattr(torch.backends.cudnn, "conv", None)
+    if conv is not None and hasattr(conv, "fp32_precision"):  # torch >= 2.9; the legacy flag sets it too
+        return conv.fp32_precision == "tf32"
+    return torch.backends.cudnn.allow_tf32
 
 
 @contextlib.contextmanager
@@ -565,6 +586,8 @@ def _transform(net: DCVSMNet, target: str, dtype: torch.dtype, channels_last: bo
             _use_winograd(net)
     elif target == "cuda" or dtype in (torch.float32, torch.float64):  # the CPU epilogue: float32/64
         _fuse_conv_epilogues(net)
+        if target == "cuda" and dtype == torch.float32 and channels_last:  # its output is channels-last
+            _use_winograd_on_cuda(net)
     _fuse_residual_sums(net)
     cuda_16_bits = target == "cuda" and dtype in _LOW_PRECISION
     in_float32 = _keep_in_float32(net) if cuda_16_bits else []
