@@ -1,19 +1,20 @@
 #!/usr/bin/env bash
 # The fast inference path (dcvsmnet.fast) on a GPU machine, in one call:
 #
-#   OUT=/tmp/gpu_out [PAIR=motorcycle.npz] bash benchmarks/gpu_fast.sh
+#   OUT=/tmp/gpu_out [PAIR=motorcycle.npz] [TESTS="tests/test_fast.py ..."] bash benchmarks/gpu_fast.sh
 #
-# Builds the extension in place if it has no CUDA kernels yet, runs the CUDA tests of the fast path's
-# files, times the same-size 3x3 convolutions by Winograd against cuDNN with TF32 off
-# (benchmarks/bench_conv3x3.py), times benchmarks/bench_fast.py on cuda (reference vs fast float32 /
-# bfloat16 at 384x1248: batch 1 at default precision and with TF32 off, batch 4), counts the network's FLOPs against the card's
-# matrix-multiply rate (benchmarks/arithmetic_floor.py), leaves each rewrite out in turn
-# (benchmarks/ablate_fast.py), profiles the kernels (benchmarks/profile_fast.py), measures latency
-# against resolution and, with PAIR (the Motorcycle pair as an .npz, see motorcycle_vs_sgbm.py), the
-# shipped weights' accuracy on the GPU in fp32 and bf16. Everything lands in $OUT/fast.tar.gz (the
-# device returns only a handful of files); the tables are printed. Each stage has a time limit, cut to
-# what is left of LIMIT (default 560 s from the start, inside the device's 600 s per call), so that a
-# hang still leaves the others' results and the packing.
+# Builds the extension in place if it has no CUDA kernels yet, then, in this order (the first stages
+# matter most when time runs short): the CUDA tests of the fast path's files (TESTS); the same-size 3x3
+# convolutions by Winograd against cuDNN with TF32 off (benchmarks/bench_conv3x3.py);
+# benchmarks/bench_fast.py on cuda (reference vs fast float32 / bfloat16 at 384x1248: batch 1 at default
+# precision and with TF32 off, batch 4); a kernel profile of the fast and the reference paths
+# (benchmarks/profile_fast.py); each rewrite left out in turn (benchmarks/ablate_fast.py); the network's
+# FLOPs against the card's matrix-multiply rate (benchmarks/arithmetic_floor.py); with PAIR (the
+# Motorcycle pair as an .npz, see motorcycle_vs_sgbm.py) the shipped weights' accuracy on the GPU in
+# fp32 and bf16; latency against resolution. Everything lands in $OUT/fast.tar.gz (the device returns
+# only a handful of files); the tables are printed. Each stage has a time limit, cut to what is left of
+# LIMIT (default 560 s from the start, inside the device's 600 s per call), so that a hang still leaves
+# the others' results and the packing.
 set -uo pipefail
 START=$(date +%s)
 LIMIT=${LIMIT:-560}
@@ -42,8 +43,10 @@ stage() {  # stage NAME SECONDS COMMAND...: runs it with a time limit, its outpu
   timeout -k 5 "$limit" "$@" >"$R/$name.log" 2>&1 || { status=1; echo "== $name failed"; tail -15 "$R/$name.log"; }
   echo "== $name: ${SECONDS}s"
 }
-stage tests 240 "$PY" -m pytest -q -m cuda -p no:cacheprovider -rfE tests/test_fast.py tests/test_ops_epilogue.py \
-  tests/test_ops_winograd.py tests/test_ops_channels_last.py tests/test_train.py tests/test_procedural.py
+TESTS=${TESTS:-tests/test_fast.py tests/test_ops_winograd.py tests/test_ops_epilogue.py tests/test_ops_channels_last.py \
+  tests/test_train.py tests/test_procedural.py}
+# shellcheck disable=SC2086  # TESTS is a list of paths
+stage tests 240 "$PY" -m pytest -q -m cuda -p no:cacheprovider -rfE $TESTS
 tail -2 "$R/tests.log"
 stage conv3x3 60 "$PY" -m pytest -q -p no:cacheprovider benchmarks/bench_conv3x3.py -k cuda \
   --benchmark-columns=min,median,max --benchmark-json="$R/bench_conv3x3_cuda.json"
@@ -51,16 +54,17 @@ grep -E "^test_" "$R/conv3x3.log"
 stage bench_fast 180 "$PY" -m pytest -q -p no:cacheprovider benchmarks/bench_fast.py -k cuda \
   --benchmark-columns=min,median,max --benchmark-json="$R/bench_fast_cuda.json"
 [ -f "$R/bench_fast_cuda.json" ] && "$PY" benchmarks/bench_fast.py "$R/bench_fast_cuda.json" | tee "$R/bench_fast_cuda.md"
-stage floor 60 "$PY" benchmarks/arithmetic_floor.py --device cuda --json "$R/floor.json"
-tail -7 "$R/floor.log"
+stage profile 120 "$PY" benchmarks/profile_fast.py --out "$R" --dtypes fp32,fp32-ieee,bf16 --reference
+grep -h -A4 "^# " "$R"/profile_*.txt
 stage ablate 120 "$PY" benchmarks/ablate_fast.py --out "$R"
 [ -f "$R/ablate_fast.md" ] && cat "$R/ablate_fast.md"
-stage profile 90 "$PY" benchmarks/profile_fast.py --out "$R" --dtypes fp32,fp32-ieee,bf16
-stage latency 90 "$PY" benchmarks/latency_vs_resolution.py --out "$R" --rounds 10
-[ -f "$R/latency_vs_resolution.md" ] && cat "$R/latency_vs_resolution.md"
+stage floor 40 "$PY" benchmarks/arithmetic_floor.py --device cuda --json "$R/floor.json"
+tail -7 "$R/floor.log"
 if [ -n "${PAIR:-}" ]; then
-  stage motorcycle 120 "$PY" benchmarks/motorcycle_vs_sgbm.py --device cuda --pair "$PAIR" --json "$R/motorcycle.json"
+  stage motorcycle 90 "$PY" benchmarks/motorcycle_vs_sgbm.py --device cuda --pair "$PAIR" --json "$R/motorcycle.json"
   tail -6 "$R/motorcycle.log"
 fi
+stage latency 90 "$PY" benchmarks/latency_vs_resolution.py --out "$R" --rounds 10
+[ -f "$R/latency_vs_resolution.md" ] && cat "$R/latency_vs_resolution.md"
 tar -czf "$OUT/fast.tar.gz" -C "$OUT" fast && rm -rf "$R"
 exit $status

@@ -1,6 +1,7 @@
 """Where the fast path's GPU time goes: a kernel profile of one forward at 384x1248, batch 1.
 
-    python benchmarks/profile_fast.py --out DIR [--dtypes fp32,fp32-ieee,bf16] [--height 384 --width 1248]
+    python benchmarks/profile_fast.py --out DIR [--dtypes fp32,fp32-ieee,bf16] [--reference]
+                                      [--height 384 --width 1248]
 
 For each precision: `optimize_for_inference(model, dtype=..., cuda_graphs=False)` (the same kernels
 a graph replays, launched eagerly so the profiler sees each one), three warm-up calls, then
@@ -8,7 +9,10 @@ torch.profiler over five calls. Writes DIR/profile_<dtype>.txt: the GPU time per
 category (kernel-name patterns below) and the 40 kernels with the most GPU time, and
 DIR/profile.json with the same figures, plus the GPU time of each convolution call by its input
 shapes (which layers are slow in which precision). Also times the graph replay of the same path, so
-the kernel total can be compared with what a user sees.
+the kernel total can be compared with what a user sees. With --reference, the reference path too
+(the authors' loops, eager, float32 at the settings of --dtypes' fp32 entries), to
+DIR/profile_reference_<dtype>.txt: what its convolutions alone take bounds any path that runs the same
+convolutions.
 """
 
 from __future__ import annotations
@@ -90,8 +94,10 @@ def convolution_calls(prof, time_us, calls: int = CALLS, most: int = 30) -> list
 
 
 def report(label: str, result: dict) -> str:
+    timed = (f"graph replay {result['graph_replay_ms']:.2f} ms" if "graph_replay_ms" in result
+             else f"eager call {result['eager_ms']:.2f} ms")
     lines = [f"# {label}: {result['kernel_us_per_forward'] / 1e3:.2f} ms of GPU kernels per forward, "
-             f"{result['launches_per_forward']} launches; graph replay {result['graph_replay_ms']:.2f} ms", "",
+             f"{result['launches_per_forward']} launches; {timed}", "",
              "| category | ms per forward | share | launches |", "|---|---:|---:|---:|"]
     total = result["kernel_us_per_forward"]
     for name, us in sorted(result["categories_us"].items(), key=lambda kv: -kv[1]):
@@ -123,6 +129,9 @@ def main() -> None:
                         help="comma-separated: fp32, fp32-ieee (TF32 off), bf16, fp16")
     parser.add_argument("--height", type=int, default=384)
     parser.add_argument("--width", type=int, default=1248)
+    parser.add_argument("--reference", action="store_true",
+                        help="also profile the reference path (ops='reference', eager) at the float32 settings "
+                             "among --dtypes: how much of its time its convolutions take")
     args = parser.parse_args()
     if not torch.cuda.is_available():
         raise SystemExit("profile_fast.py needs a GPU")
@@ -143,6 +152,17 @@ def main() -> None:
         text = report(f"fast {name}, {results['size']}, {results['card']}", result)
         _write(args.out / f"profile_{name}.txt", text)
         print(text)
+    if args.reference:
+        reference = DCVSMNet(ops="reference").cuda().eval()
+        reference.load_state_dict(model.state_dict())
+        for name in (n for n in args.dtypes if DTYPES[n][0] == torch.float32):
+            with precision(DTYPES[name][1]), torch.no_grad():
+                result = profile(reference, left, right)
+                result["eager_ms"] = median_ms(lambda: reference(left, right), 10, 2, torch.device("cuda"))
+            results[f"reference-{name}"] = result
+            text = report(f"reference {name}, {results['size']}, {results['card']}", result)
+            _write(args.out / f"profile_reference_{name}.txt", text)
+            print(text)
     _write(args.out / "profile.json", json.dumps(results, indent=1))
 
 
