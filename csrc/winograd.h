@@ -43,6 +43,18 @@ DCVSM_HOST_DEVICE void filter_1d(double g0, double g1, double g2, double* out) {
   for (int i = 0; i < 6; ++i) out[i] = G[i][0] * g0 + G[i][1] * g1 + G[i][2] * g2;
 }
 
+// U = G g G^T for one 3x3 filter g (row-major), in double: U[p] goes to u[p * stride], p = 6*row + column.
+template <typename T>
+DCVSM_HOST_DEVICE void transform_filter(const T* g, T* u, int64_t stride) {
+  double gg[3][6];  // G g: gg[j] is G applied to the filter's column j
+  for (int j = 0; j < 3; ++j) filter_1d(g[j], g[3 + j], g[6 + j], gg[j]);
+  for (int i = 0; i < 6; ++i) {
+    double row[6];  // (G g G^T)[i][*]
+    filter_1d(gg[0][i], gg[1][i], gg[2][i], row);
+    for (int j = 0; j < 6; ++j) u[(i * 6 + j) * stride] = static_cast<T>(row[j]);
+  }
+}
+
 // B^T applied to one column (d0..d5) of a patch: r0..r5.
 template <typename T>
 DCVSM_HOST_DEVICE void input_1d(T d0, T d1, T d2, T d3, T d4, T d5, T& r0, T& r1, T& r2, T& r3, T& r4, T& r5) {

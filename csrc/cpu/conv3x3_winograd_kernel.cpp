@@ -24,14 +24,7 @@ void transform_weights(const T* weight, T* u, int64_t K, int64_t C) {
   at::parallel_for(0, K * C, 64, [&](int64_t begin, int64_t end) {
     for (int64_t kc = begin; kc < end; ++kc) {
       const int64_t k = kc / C, c = kc % C;
-      const T* g = weight + kc * 9;
-      double gg[3][6];  // G g: gg[j] is G applied to the filter's column j
-      for (int j = 0; j < 3; ++j) filter_1d(g[j], g[3 + j], g[6 + j], gg[j]);
-      for (int i = 0; i < 6; ++i) {
-        double row[6];  // (G g G^T)[i][*]
-        filter_1d(gg[0][i], gg[1][i], gg[2][i], row);
-        for (int j = 0; j < 6; ++j) u[((i * 6 + j) * C + c) * K + k] = static_cast<T>(row[j]);
-      }
+      transform_filter(weight + kc * 9, u + c * K + k, C * K);
     }
   });
 }

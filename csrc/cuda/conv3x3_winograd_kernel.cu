@@ -28,14 +28,7 @@ __global__ void __launch_bounds__(kThreads)
   const int64_t index = int64_t(blockIdx.x) * kThreads + threadIdx.x;
   if (index >= K * C) return;
   const int64_t k = index % K, c = index / K;  // k fastest: the stores to U[p][c][k] are coalesced
-  const T* g = weight + (k * C + c) * 9;
-  double gg[3][6];  // G g: gg[j] is G applied to the filter's column j
-  for (int j = 0; j < 3; ++j) filter_1d(g[j], g[3 + j], g[6 + j], gg[j]);
-  for (int i = 0; i < 6; ++i) {
-    double row[6];  // (G g G^T)[i][*]
-    filter_1d(gg[0][i], gg[1][i], gg[2][i], row);
-    for (int j = 0; j < 6; ++j) u[((i * 6 + j) * C + c) * K + k] = static_cast<T>(row[j]);
-  }
+  transform_filter(weight + (k * C + c) * 9, u + c * K + k, C * K);
 }
 
 template <typename T>
