@@ -23,7 +23,9 @@ OUT=${OUT:-$PWD/gpu_out}
 PY=${PYTHON:-python3}
 R=$OUT/fast
 mkdir -p "$R"
-export PYTHONUNBUFFERED=1 MAX_JOBS=${MAX_JOBS:-$(nproc)} DCVSM_CUDA=1
+# DCVSM_CUDA_WINOGRAD=1: the fast float32 path runs its 3x3 convolutions by Winograd while TF32 is off
+# (dcvsmnet.fast._cuda_winograd_enabled), so that this script measures it.
+export PYTHONUNBUFFERED=1 MAX_JOBS=${MAX_JOBS:-$(nproc)} DCVSM_CUDA=1 DCVSM_CUDA_WINOGRAD=${DCVSM_CUDA_WINOGRAD:-1}
 export PYTHONPATH=$PWD:$PWD/python${PYTHONPATH:+:$PYTHONPATH}
 status=0
 

@@ -272,11 +272,17 @@ def conv_precision():
 
 
 def test_the_cuda_float32_rewrites_use_winograd_only_with_tf32_off(monkeypatch, conv_precision):
-    """The CUDA float32 sequence, run here on the CPU: its 57 same-size 3x3 convolutions go to
-    conv3x3_winograd while cuDNN's float32 convolutions are IEEE, to cuDNN (here: the CPU's) while TF32
-    is on, and either way the disparity is the eager network's up to float32 rounding."""
+    """The CUDA float32 sequence with DCVSM_CUDA_WINOGRAD=1, run here on the CPU: its 57 same-size 3x3
+    convolutions go to conv3x3_winograd while cuDNN's float32 convolutions are IEEE, to cuDNN (here: the
+    CPU's) while TF32 is on, and either way the disparity is the eager network's up to float32 rounding.
+    Without the switch, and in NCHW, none goes to it."""
     model = _model(seed=24)
     left, right = (t.contiguous(memory_format=torch.channels_last) for t in _images(1, 64, 128, seed=25))
+    monkeypatch.delenv("DCVSM_CUDA_WINOGRAD", raising=False)
+    off = copy.deepcopy(model)
+    _transform(off, "cuda", torch.float32, channels_last=True)
+    assert not any(m.winograd for m in off.modules() if isinstance(m, _ConvEpilogue))
+    monkeypatch.setenv("DCVSM_CUDA_WINOGRAD", "1")
     net = copy.deepcopy(model)
     _transform(net, "cuda", torch.float32, channels_last=True)
     assert sum(m.winograd for m in net.modules() if isinstance(m, _ConvEpilogue)) == 57

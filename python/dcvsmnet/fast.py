@@ -12,7 +12,8 @@ What it changes, in a deep copy (the model passed in is left as it is):
   and activation applied inside the oneDNN call, except in float32 the same-size 3x3 2-D ones, which run
   by Winograd's algorithm (`dcvsm_ext.conv3x3_winograd`, a quarter of the multiply-adds); the same on
   CUDA in float32 while TF32 is off for convolutions (IEEE float32 convolutions are compute-bound; with
-  TF32 on, cuDNN's tensor-core kernels are faster);
+  TF32 on, cuDNN's tensor-core kernels are faster), for now only with DCVSM_CUDA_WINOGRAD=1 (not yet
+  run on a GPU);
 - each hourglass's 16 -> 1 transposed convolution as an equivalent plain one (`_phase_conv`);
 - optionally bfloat16 (CUDA and CPU with AMX / avx512-bf16) or float16 (CUDA) convolutions under
   autocast, with the top-k regression and the upsampling kept in float32; on CUDA the odd-channel
@@ -27,6 +28,7 @@ from __future__ import annotations
 
 import contextlib
 import copy
+import os
 import warnings
 
 import torch
@@ -346,6 +348,14 @@ def _fuse_conv_epilogues(net: nn.Module) -> None:
     _replace_children(net, fused)
 
 
+def _cuda_winograd_enabled() -> bool:
+    """DCVSM_CUDA_WINOGRAD=1 in the environment. The CUDA kernel of conv3x3_winograd was written in a
+    session that got no GPU time: until its CUDA tests (tests/test_ops_winograd.py) and its timings against
+    cuDNN (benchmarks/bench_conv3x3.py, benchmarks/gpu_fast.sh, which sets the switch) have run on a card,
+    the CUDA float32 path does not route convolutions to it unless asked to."""
+    return os.environ.get("DCVSM_CUDA_WINOGRAD") == "1"
+
+
 def _use_winograd_on_cuda(net: nn.Module) -> None:
     """In place: every `_ConvEpilogue` whose convolution `_winograd_applies` runs by Winograd's algorithm
     in float32 while TF32 is off for convolutions."""
@@ -586,7 +596,8 @@ def _transform(net: DCVSMNet, target: str, dtype: torch.dtype, channels_last: bo
             _use_winograd(net)
     elif target == "cuda" or dtype in (torch.float32, torch.float64):  # the CPU epilogue: float32/64
         _fuse_conv_epilogues(net)
-        if target == "cuda" and dtype == torch.float32 and channels_last:  # its output is channels-last
+        # Winograd's output is channels-last; on CUDA only where asked for (see _cuda_winograd_enabled).
+        if target == "cuda" and dtype == torch.float32 and channels_last and _cuda_winograd_enabled():
             _use_winograd_on_cuda(net)
     _fuse_residual_sums(net)
     cuda_16_bits = target == "cuda" and dtype in _LOW_PRECISION
