@@ -2,9 +2,10 @@
 each one left out in turn, then with all of them again (drift), in one process, batch 1, 192
 disparities, the shipped weights, random images, for float32 and bfloat16 at PyTorch's default
 precision settings and float32 with TF32 off ("fp32-ieee"); each rewrite is left out only in the
-precisions where it changes the model. Medians of
-synchronised calls after a warm-up (which captures the CUDA graph). A rewrite that does not pay on a
-card shows here first; the disparity differences to the all-rewrites model are rounding.
+precisions where it changes the model. Medians of synchronised calls after a warm-up (which captures
+the CUDA graph). A rewrite that does not pay on a card shows here first; the disparity differences to
+the all-rewrites model are rounding. (`_use_winograd_on_cuda` takes effect with DCVSM_CUDA_WINOGRAD=1,
+which benchmarks/gpu_fast.sh sets.)
 
     python benchmarks/ablate_fast.py --out DIR [--rounds 30] [--height 384 --width 1248] [--device cuda]
 
@@ -36,8 +37,6 @@ REWRITES = {
 # name -> (dtype, precision settings); "fp32-ieee": float32 with TF32 off (convolutions and matmuls)
 PRECISIONS = {"fp32": (torch.float32, "default"), "bf16": (torch.bfloat16, "default"),
               "fp32-ieee": (torch.float32, "tf32-off")}
-
-
 
 
 def measure(height: int, width: int, rounds: int, device: torch.device) -> list[dict]:
