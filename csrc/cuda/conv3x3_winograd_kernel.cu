@@ -94,12 +94,10 @@ __global__ void __launch_bounds__(kThreads)
       const int64_t ox = t.px + g.d * (kTile * t.tx + e);
       if (ox >= g.W) break;
       const int64_t o = ((t.n * g.H + oy) * g.W + ox) * g.K + k;
-      // conv_epilogue's arithmetic: bias, then the residual, then LeakyReLU as torch computes it (slope 0:
-      // ReLU, 0 even at -inf; NaN stays NaN).
+      // conv_epilogue's arithmetic: bias, then the residual, then its activation.
       T value = y[e] + b;
       if (kResidual) value = value + residual[o];
-      if (act && !(value > T(0) || value != value)) value = slope == T(0) ? T(0) : value * slope;
-      out[o] = value;
+      out[o] = act ? cuda::activation(value, slope) : value;
     }
   }
 }

@@ -20,12 +20,6 @@ using cuda::current_stream;
 
 constexpr int kThreads = 256;
 
-// LeakyReLU as torch computes it, and for slope 0 ReLU's 0 even at -inf (where v * 0 would be NaN).
-template <typename T>
-__device__ __forceinline__ T activation(T v, T slope) {
-  return v > T(0) || v != v ? v : (slope == T(0) ? T(0) : v * slope);
-}
-
 // 16 consecutive bytes, moved as one access: 4 floats, 8 halves / bfloat16, 2 doubles.
 template <typename T>
 struct alignas(16) Pack {
@@ -74,7 +68,7 @@ __global__ void __launch_bounds__(kThreads)
     // bias is read through the read-only cache (const __restrict__): a few lines, hit by every thread.
     acc_t v = static_cast<acc_t>(xs.v[t]) + static_cast<acc_t>(bias[c]);
     if (kResidual) v = v + static_cast<acc_t>(rs.v[t]);
-    result.v[t] = static_cast<scalar_t>(act ? activation(v, slope) : v);
+    result.v[t] = static_cast<scalar_t>(act ? cuda::activation(v, slope) : v);
     if (++r == inner) {  // c stays in [0, channels) even past n, so the padding reads a real bias
       r = 0;
       if (++c == channels) c = 0;

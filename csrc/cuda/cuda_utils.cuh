@@ -62,6 +62,13 @@ __device__ __forceinline__ void store4(T* p, const Vec4<T>& value) {
   *reinterpret_cast<Vec4<T>*>(p) = value;
 }
 
+// conv_epilogue's activation (also conv3x3_winograd's): LeakyReLU as torch computes it, and for slope 0
+// ReLU's 0 even at -inf (where v * 0 would be NaN); NaN stays NaN.
+template <typename T>
+__device__ __forceinline__ T activation(T v, T slope) {
+  return v > T(0) || v != v ? v : (slope == T(0) ? T(0) : v * slope);
+}
+
 // exp and sqrt in the accumulation type (the float functions for float, the double ones for double).
 __device__ __forceinline__ float exp_acc(float x) { return expf(x); }
 __device__ __forceinline__ double exp_acc(double x) { return exp(x); }
