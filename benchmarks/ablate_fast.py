@@ -26,7 +26,7 @@ import torch
 
 from dcvsmnet import fast, load_pretrained
 from dcvsmnet.io import atomic_output
-from latency_vs_resolution import median_ms, precision  # beside this file
+from latency_vs_resolution import PRECISIONS, median_ms, precision  # beside this file
 
 # name of the function in dcvsmnet.fast -> (its no-op, the precisions in which it changes the model)
 REWRITES = {
@@ -34,9 +34,7 @@ REWRITES = {
     "_keep_in_float32": (lambda net: [], {"bf16"}),
     "_use_winograd_on_cuda": (lambda net: None, {"fp32-ieee"}),
 }
-# name -> (dtype, precision settings); "fp32-ieee": float32 with TF32 off (convolutions and matmuls)
-PRECISIONS = {"fp32": (torch.float32, "default"), "bf16": (torch.bfloat16, "default"),
-              "fp32-ieee": (torch.float32, "tf32-off")}
+MEASURED = ("fp32", "bf16", "fp32-ieee")  # names of latency_vs_resolution.PRECISIONS
 
 
 def measure(height: int, width: int, rounds: int, device: torch.device) -> list[dict]:
@@ -44,7 +42,8 @@ def measure(height: int, width: int, rounds: int, device: torch.device) -> list[
     model = load_pretrained(device=device)
     left, right = (torch.randn(1, 3, height, width, device=device) for _ in range(2))
     rows = []
-    for dtype_name, (dtype, settings) in PRECISIONS.items():
+    for dtype_name in MEASURED:
+        dtype, settings = PRECISIONS[dtype_name]
         if not fast.bfloat16_supported(device) and dtype == torch.bfloat16:
             print(f"{device}: no bfloat16 convolutions, no bf16 rows", file=sys.stderr)
             continue

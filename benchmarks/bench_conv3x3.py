@@ -18,6 +18,7 @@ import torch
 import torch.nn.functional as F
 
 import dcvsm_ext
+from latency_vs_resolution import precision  # beside this file
 
 CASES = {
     "32->32 at 192x624": (32, 32, 192, 624, 1),
@@ -54,11 +55,11 @@ PARAMS = [("cpu", impl) for impl in IMPLS["cpu"]] + [
 @pytest.fixture
 def ieee_float32():
     """TF32 off for cuDNN's convolutions and cuBLAS, cuDNN autotuning on (as the fast path runs)."""
-    before = torch.backends.cudnn.allow_tf32, torch.backends.cuda.matmul.allow_tf32, torch.backends.cudnn.benchmark
-    torch.backends.cudnn.allow_tf32 = torch.backends.cuda.matmul.allow_tf32 = False
+    before = torch.backends.cudnn.benchmark
     torch.backends.cudnn.benchmark = True
-    yield
-    torch.backends.cudnn.allow_tf32, torch.backends.cuda.matmul.allow_tf32, torch.backends.cudnn.benchmark = before
+    with precision("tf32-off"):
+        yield
+    torch.backends.cudnn.benchmark = before
 
 
 @pytest.mark.parametrize("case", list(CASES))

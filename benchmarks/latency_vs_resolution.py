@@ -40,6 +40,12 @@ def _size(text: str) -> tuple[int, int]:
     return h, w
 
 
+# The fast path's precisions as the benchmarks name them: name -> (dtype, settings for `precision`);
+# "fp32-ieee" is float32 with TF32 off (convolutions and matmuls).
+PRECISIONS = {"fp32": (torch.float32, "default"), "fp32-ieee": (torch.float32, "tf32-off"),
+              "bf16": (torch.bfloat16, "default"), "fp16": (torch.float16, "default")}
+
+
 @contextlib.contextmanager
 def precision(name: str):
     """PyTorch's default float32 settings ("default": TF32 on for cuDNN's convolutions, off for matmuls),

@@ -27,7 +27,7 @@ import torch
 from dcvsmnet import DCVSMNet
 from dcvsmnet.fast import optimize_for_inference
 from dcvsmnet.io import atomic_output
-from latency_vs_resolution import median_ms, precision  # beside this file
+from latency_vs_resolution import PRECISIONS, median_ms, precision  # beside this file
 
 CALLS = 5
 # First match wins; names are cuDNN / cuBLAS / ATen / our kernels' (csrc/cuda).
@@ -41,9 +41,6 @@ CATEGORIES = [
     ("reductions", r"reduce|Reduce|softmax|sum"),
     ("interpolation", r"interp|bilinear|nearest|grid"),
 ]
-# name -> (dtype, precision settings); "fp32-ieee": float32 with TF32 off (convolutions and matmuls)
-DTYPES = {"fp32": (torch.float32, "default"), "fp32-ieee": (torch.float32, "tf32-off"),
-          "bf16": (torch.bfloat16, "default"), "fp16": (torch.float16, "default")}
 # The innermost ops of a convolution on CUDA: their device time is that of their own kernels (for
 # conv3x3_winograd: its transforms and its batched product).
 CONVOLUTION_OPS = ("aten::cudnn_convolution", "aten::cudnn_convolution_transpose", "dcvsm_ext::conv3x3_winograd")
@@ -111,9 +108,9 @@ def report(label: str, result: dict) -> str:
 
 def _dtype_list(text: str) -> list[str]:
     names = [name.strip() for name in text.split(",")]
-    unknown = [name for name in names if name not in DTYPES]
+    unknown = [name for name in names if name not in PRECISIONS]
     if unknown:
-        raise argparse.ArgumentTypeError(f"unknown {', '.join(unknown)}; known: {', '.join(DTYPES)}")
+        raise argparse.ArgumentTypeError(f"unknown {', '.join(unknown)}; known: {', '.join(PRECISIONS)}")
     return names
 
 
@@ -142,7 +139,7 @@ def main() -> None:
     results = {"card": torch.cuda.get_device_name(), "torch": torch.__version__,
                "size": f"{args.height}x{args.width}"}
     for name in args.dtypes:
-        dtype, settings = DTYPES[name]
+        dtype, settings = PRECISIONS[name]
         with precision(settings):
             eager = optimize_for_inference(model, dtype=dtype, cuda_graphs=False)
             result = profile(eager, left, right)
@@ -155,8 +152,8 @@ def main() -> None:
     if args.reference:
         reference = DCVSMNet(ops="reference").cuda().eval()
         reference.load_state_dict(model.state_dict())
-        for name in (n for n in args.dtypes if DTYPES[n][0] == torch.float32):
-            with precision(DTYPES[name][1]), torch.no_grad():
+        for name in (n for n in args.dtypes if PRECISIONS[n][0] == torch.float32):
+            with precision(PRECISIONS[name][1]), torch.no_grad():
                 result = profile(reference, left, right)
                 result["eager_ms"] = median_ms(lambda: reference(left, right), 10, 2, torch.device("cuda"))
             results[f"reference-{name}"] = result
