@@ -142,6 +142,7 @@ def user_errors(tmp_path):
     cv2.imwrite(str(tmp_path / "small.png"), np.zeros((32, 32, 3), np.uint8))
     (tmp_path / "empty_a").mkdir()
     (tmp_path / "empty_b").mkdir()
+    (tmp_path / "dcvsm_demo.png").mkdir()
     state = torch.load(pathlib.Path(__file__).parent / "data" / "upstream_vectors.pt")
     broken = dict(state["checkpoint"]["model"])
     broken.pop(next(k for k in broken if "hourglass_2" in k))
@@ -161,7 +162,26 @@ def user_errors(tmp_path):
         (["infer", str(good), str(right), "-o", out, "--checkpoint", str(tmp_path / "broken.ckpt"),
           "--cost-volumes", "gwc,concat"], "missing"),
         (["infer", str(good), str(right), "-o", out, "--half"] + FAST, "--half needs --device cuda"),
+        # outputs that could only fail after the work: refused first
+        (["infer", str(good), str(right), "-o", str(good / "x.pfm")] + FAST, "left.png is a file, not a folder"),
+        (["demo", "-o", str(tmp_path)], "dcvsm_demo.png is a folder"),
+        (["demo", "-o", str(good), "--overwrite"], "left.png is a file, not a folder"),
+        (["infer", str(tmp_path / "empty_a"), str(right), "-o", out], "not a file and a folder"),
+        (["infer", str(good), str(right), "-o", out, "--color", str(tmp_path / "c.jpg")], "the picture is a .png"),
+        (["infer", str(good), str(right), "-o", str(tmp_path / "noext"), "--color", str(tmp_path / "c.png")],
+         "noext names a folder"),
+        (["infer", str(good), str(right), "-o", out, "--calib", str(calib(tmp_path, "big", width=2964, height=1988))]
+         + FAST, "gives 2964x1988 but"),
+        (["infer", str(good), str(right), "-o", out, "--calib", str(calib(tmp_path, "inf", ndisp="inf"))],
+         "ndisp=inf is not a whole number"),
     ]
+
+
+def calib(folder, name, **fields):
+    """A Middlebury calib.txt (focal 100 px, baseline 50) with extra fields."""
+    path = folder / f"calib_{name}.txt"
+    path.write_text("cam0=[100 0 48; 0 100 32; 0 0 1]\nbaseline=50\n" + "".join(f"{k}={v}\n" for k, v in fields.items()))
+    return path
 
 
 def test_user_errors_exit_2_with_one_line(tmp_path, capsys):
@@ -171,6 +191,36 @@ def test_user_errors_exit_2_with_one_line(tmp_path, capsys):
         lines = err.strip().splitlines()
         assert lines[-1].startswith("dcvsm: error: ") and message in lines[-1], (argv, err)
         assert "Traceback" not in err
+
+
+def test_pairs_that_would_write_one_file_are_refused(tmp_path, capsys):
+    import cv2
+
+    image = np.zeros((64, 96, 3), np.uint8)
+    for side in ("L", "R"):
+        (tmp_path / side).mkdir()
+        for suffix in (".png", ".jpg"):
+            cv2.imwrite(str(tmp_path / side / f"a{suffix}"), image)
+    code, _, err = run(["infer", str(tmp_path / "L"), str(tmp_path / "R"), "-o", str(tmp_path / "out")] + FAST,
+                       capsys)
+    assert code == 2 and "would both write" in err and "a.pfm" in err, err
+    assert not (tmp_path / "out").exists()
+
+
+def test_max_disp_applies_to_any_checkpoint(tmp_path):
+    from dcvsmnet import DCVSMNet, save_checkpoint
+    from dcvsmnet.cli import load_model, make_parser
+
+    save_checkpoint(DCVSMNet(max_disp=64), tmp_path / "d64.pt")
+
+    def config(*options):
+        return load_model(make_parser().parse_args(["infer", "l", "r", "-o", "x.pfm", *options])).config
+
+    assert config("--checkpoint", str(tmp_path / "d64.pt")).max_disp == 64  # its own by default
+    assert config("--checkpoint", str(tmp_path / "d64.pt"), "--max-disp", "128").max_disp == 128
+    assert config("--checkpoint", str(tmp_path / "d64.pt"), "--max-disp", "96",
+                  "--cost-volumes", "gwc,norm_correlation").max_disp == 96
+    assert config("--max-disp", "64").max_disp == 64 and config().max_disp == 192  # the shipped weights
 
 
 def test_export_writes_an_onnx_file_that_onnxruntime_runs(tmp_path, capsys):

@@ -156,6 +156,37 @@ def test_unreadable_or_foreign_files_give_clear_errors(tmp_path):
         load_checkpoint({"format": "dcvsmnet", "config": {"cost_volumes": ["sad"]}, "model": {}}, ops="reference")
 
 
+def test_the_disparity_range_is_chosen_at_load_time(tmp_path, authors):
+    """The weights do not depend on max_disp: any checkpoint builds at the range asked for, and a
+    variant given to check the file is compared without it."""
+    path = tmp_path / "d64.ckpt"
+    save_checkpoint(DCVSMNet(max_disp=64, ops="reference"), path)
+    assert load_checkpoint(path, ops="reference").config.max_disp == 64  # the saved range by default
+    assert load_checkpoint(path, ops="reference", max_disp=128).config.max_disp == 128
+    assert load_checkpoint(path, variant="gwc_and_norm_correlation", ops="reference").config.max_disp == 64
+    assert load_checkpoint(authors, ops="reference", max_disp=96).config.max_disp == 96
+    with pytest.raises(ValueError, match="max_disp must be a positive multiple of 32"):
+        load_checkpoint(path, ops="reference", max_disp=100)
+
+
+def test_only_a_dcvsmnet_is_saved(tmp_path):
+    path = tmp_path / "keep.ckpt"
+    model = DCVSMNet(max_disp=64, ops="reference")
+    save_checkpoint(torch.compile(model), path)  # the wrapped network; compiling waits for a first call
+    assert load_checkpoint(path, ops="reference").config == model.config
+    before = path.read_bytes()
+    for other, message in [(dcvsmnet.optimize_for_inference(model), "save the DCVSMNet given to optimize"),
+                           (torch.nn.Linear(2, 2), "got Linear"), (None, "got NoneType")]:
+        with pytest.raises(ValueError, match=message):
+            save_checkpoint(other, path)
+    assert path.read_bytes() == before
+
+
+def test_a_state_dict_of_non_tensors_is_refused():
+    with pytest.raises(ValueError, match=r"holds non-tensors \(a\)"):
+        load_checkpoint({"model": {"a": 1, "b": torch.zeros(1)}}, ops="reference")
+
+
 def test_package_exports_the_documented_api():
     for name in ("DCVSMNet", "DCVSMNetConfig", "VARIANTS", "load_checkpoint", "save_checkpoint", "predict",
                  "disparity_loss", "end_point_error", "d1_error", "bad_pixel_rate", "valid_mask"):

@@ -104,8 +104,21 @@ def test_predict_restores_train_mode(model):
         (torch.zeros(32, 64, 3), torch.zeros(32, 64, 3), r"floating image must be \[3, H, W\]"),
         (np.zeros((32, 64, 3), np.int32), np.zeros((32, 64, 3), np.int32), "uint8 .* or floating"),
         ([[0]], [[0]], "numpy array or a torch.Tensor"),
+        (np.zeros((0, 64, 3), np.uint8), np.zeros((0, 64, 3), np.uint8), r"left is empty: \(0, 64, 3\)"),
+        (torch.zeros(3, 32, 0), torch.zeros(3, 32, 0), "left is empty"),
+        (torch.full((3, 32, 64), 255.0), torch.zeros(3, 32, 64), r"values in \[0, 1\], got 255 to 255 \(divide"),
+        (torch.zeros(3, 32, 64), torch.full((3, 32, 64), -0.5), r"right: .*got -0.5 to -0.5"),
+        (torch.full((3, 32, 64), float("nan")), torch.zeros(3, 32, 64), "left holds NaN or infinite values"),
     ],
 )
 def test_predict_rejects_bad_images(model, left, right, match):
     with pytest.raises(ValueError, match=match):
         predict(model, left, right)
+
+
+def test_predict_takes_floats_a_little_outside_0_1_and_needs_a_model(model):
+    """Resampled images overshoot [0, 1] a little: accepted. No model: a clear error."""
+    image = torch.rand(3, 32, 64) * 1.04 - 0.02
+    assert predict(model, image, image).shape == (32, 64)
+    with pytest.raises(ValueError, match="model must be a DCVSMNet"):
+        predict(None, image, image)

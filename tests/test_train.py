@@ -48,6 +48,25 @@ def test_a_state_saved_before_a_new_option_resumes_with_its_default(tmp_path):
     assert torch.load(tmp_path / STATE_FILE, weights_only=False)["step"] == 2
 
 
+def test_a_new_run_replaces_no_files_and_a_bad_state_is_reported(tmp_path):
+    """Without --resume, a folder holding any file a run writes is refused (the files kept); an output
+    folder that is a file, and a state file that is not one, fail in one clear line."""
+    config = dict(max_steps=1, **TINY)
+    (tmp_path / "best.pt").write_bytes(b"an earlier run's weights")
+    with pytest.raises(ValueError, match=r"holds a run already \(best.pt\)"):
+        train(TrainConfig("procedural", str(tmp_path), **config))
+    assert (tmp_path / "best.pt").read_bytes() == b"an earlier run's weights"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["best.pt"]  # no log started either
+    with pytest.raises(ValueError, match="is a file, not a folder"):
+        train(TrainConfig("procedural", str(tmp_path / "best.pt"), **config))
+    (tmp_path / STATE_FILE).write_bytes(b"truncated")
+    with pytest.raises(ValueError, match="--resume: cannot read"):
+        train(TrainConfig("procedural", str(tmp_path), resume=True, **config))
+    torch.save({"step": 3}, tmp_path / STATE_FILE)
+    with pytest.raises(ValueError, match="is not a training state \\(no best_epe, config"):
+        train(TrainConfig("procedural", str(tmp_path), resume=True, **config))
+
+
 def test_a_killed_run_resumes_to_the_same_losses(tmp_path, monkeypatch):
     # 2 epochs of 3 steps, a checkpoint every 2 steps (so the one it resumes from is mid-epoch),
     # validation after every epoch.

@@ -10,6 +10,7 @@ that differ, never half loaded.
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import re
 
@@ -138,8 +139,14 @@ def authors_variants(state_dict: dict) -> list[str]:
 def save_checkpoint(model: DCVSMNet, path: str | os.PathLike, **extra) -> None:
     """Write `model` (its config and state dict, plus `extra` entries such as the epoch) to `path`.
 
-    Atomic: written to a temporary file beside `path`, then renamed over it.
+    Atomic: written to a temporary file beside `path`, then renamed over it. A `torch.compile`d
+    DCVSMNet is saved as the network it wraps.
     """
+    model = getattr(model, "_orig_mod", model)  # torch.compile's wrapper
+    if not isinstance(model, DCVSMNet):
+        hint = (": save the DCVSMNet given to optimize_for_inference (its BatchNorm is folded away here)"
+                if hasattr(model, "net") and isinstance(model.net, DCVSMNet) else "")
+        raise ValueError(f"save_checkpoint writes a DCVSMNet, got {type(model).__name__}{hint}")
     # CPU tensors: a file written during GPU training loads anywhere with a plain torch.load.
     state_dict = {k: v.detach().cpu() for k, v in model.state_dict().items()}
     payload = {**extra, "format": FORMAT, "version": VERSION, "config": model.config.to_dict(), "model": state_dict}
@@ -162,18 +169,24 @@ def _read(source) -> dict:
 
 
 def load_checkpoint(source, variant: str | DCVSMNetConfig | None = None,
-                    ops: str | OpSet = "ext") -> DCVSMNet:
+                    ops: str | OpSet = "ext", max_disp: int | None = None) -> DCVSMNet:
     """Build the model a checkpoint holds and load its weights (strictly).
 
     source: a path, or the already loaded dict. variant: the expected variant (a `VARIANTS` name or
-    a config). Our files store theirs, so it is optional (checked when given); the authors' files
-    do not, so without it the variant is inferred from the keys where that is unambiguous.
-    Floating tensors are cast to float32 (the authors' test vectors store float16).
-    Returns the model in eval mode.
+    a config; its cost volumes and coupling are checked, not its max_disp). Our files store theirs, so
+    it is optional; the authors' files do not, so without it the variant is inferred from the keys
+    where that is unambiguous. max_disp: the disparity range of the network built (default: the one
+    the checkpoint was saved with; 192 for the authors'): the weights do not depend on it, the 3-D
+    convolutions slide along the disparity axis. Floating tensors are cast to float32 (the authors'
+    test vectors store float16). Returns the model in eval mode.
     """
     data = _read(source)
     if not isinstance(data.get("model"), dict):
         raise ValueError("not a DCVSMNet checkpoint: expected a dict with a 'model' state dict")
+    odd = sorted(k for k, v in data["model"].items() if not isinstance(v, torch.Tensor))
+    if odd:
+        raise ValueError("not a DCVSMNet checkpoint: its 'model' entry holds non-tensors "
+                         f"({_summarize(set(odd), set(data['model']))})")
     state_dict = {k: v.float() if v.is_floating_point() else v for k, v in data["model"].items()}
     wanted = None if variant is None else get_variant(variant)
 
@@ -182,7 +195,7 @@ def load_checkpoint(source, variant: str | DCVSMNetConfig | None = None,
             held = DCVSMNetConfig.from_dict(data["config"])
         except (KeyError, TypeError, ValueError) as exc:
             raise ValueError(f"checkpoint has an invalid 'config' entry: {exc}") from exc
-        if wanted is not None and wanted != held:
+        if wanted is not None and dataclasses.replace(wanted, max_disp=held.max_disp) != held:
             raise ValueError(f"checkpoint holds variant {held.name!r}, not {wanted.name!r}: "
                              f"{_differences(state_dict, wanted) or 'same keys, other config'}")
         config = held
@@ -195,7 +208,7 @@ def load_checkpoint(source, variant: str | DCVSMNetConfig | None = None,
                     f"{found or 'none of ' + str(list(AUTHORS_PAIRS))}; pass variant=..."
                 )
             wanted = VARIANTS[found[0]]
-        config = wanted
+        config = dataclasses.replace(wanted, max_disp=192)  # the authors' code fixes it
         state_dict = authors_to_ours(state_dict, config)
 
     problems = _differences(state_dict, config)
@@ -203,6 +216,8 @@ def load_checkpoint(source, variant: str | DCVSMNetConfig | None = None,
         held = authors_variants(data["model"]) if data.get("format") != FORMAT else []
         holds = f"it holds {' or '.join(held)}; " if held else ""
         raise ValueError(f"checkpoint does not fit variant {config.name!r} ({holds}{problems})")
+    if max_disp is not None:
+        config = dataclasses.replace(config, max_disp=max_disp)  # validated by the config
     model = DCVSMNet.from_config(config, ops=ops)
     model.load_state_dict(state_dict, strict=True)
     return model.eval()

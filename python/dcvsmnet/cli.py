@@ -25,7 +25,7 @@ from . import io
 from .backend import get_ops
 from .checkpoint import load_checkpoint
 from .config import DCVSMNetConfig
-from .datasets import DATASETS, SPLITS, list_samples
+from .datasets import DATASETS, SPLITS, check_calib_size, list_samples, read_calib
 from .depth import StereoGeometry, disparity_to_depth
 from .evaluate import evaluate, get_protocol, output_paths, require_ground_truth
 from .inference import parse_device, predict
@@ -72,13 +72,14 @@ def load_model(args) -> DCVSMNet:
     device = parse_device(args.device)
     if args.half and device.type != "cuda":
         raise UsageError("--half needs --device cuda")
-    # --cost-volumes / --max-disp name the variant: of a random network, or the one the checkpoint must hold.
-    config = DCVSMNetConfig(cost_volumes(args), args.max_disp)
+    # --cost-volumes names the variant: of a random network, or the one the checkpoint must hold.
+    # --max-disp is the range searched, whatever the weights (they do not depend on it).
+    config = DCVSMNetConfig(cost_volumes(args), DCVSMNetConfig().max_disp if args.max_disp is None else args.max_disp)
     args.weights = args.checkpoint or "the shipped weights (trained on procedural scenes only)"
     if args.checkpoint:
-        model = load_checkpoint(args.checkpoint, variant=config if args.cost_volumes else None)
+        model = load_checkpoint(args.checkpoint, variant=config if args.cost_volumes else None, max_disp=args.max_disp)
     elif has_pretrained() and config.cost_volumes == DCVSMNetConfig().cost_volumes:
-        model = load_pretrained(max_disp=args.max_disp)
+        model = load_pretrained(max_disp=config.max_disp)
     else:
         args.weights = "random"
         why = ("no pretrained weights are shipped yet" if not has_pretrained()
@@ -95,7 +96,8 @@ def add_model_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--cost-volumes",
                         help="two (or one) of gwc, gwc_subtract, norm_correlation, concat, comma separated "
                              "(default gwc,norm_correlation; with --checkpoint: the variant it must hold)")
-    parser.add_argument("--max-disp", type=int, default=192, help="disparity range, a multiple of 32")
+    parser.add_argument("--max-disp", type=int,
+                        help="disparity range searched, a multiple of 32 (default: the checkpoint's; 192)")
     parser.add_argument("--device", default="cpu", help="cpu or cuda")
     parser.add_argument("--half", action="store_true", help="run in float16 (CUDA only)")
 
@@ -126,8 +128,15 @@ def write_png(path, rgb: np.ndarray) -> None:
 
 
 def check_writable(path: pathlib.Path, overwrite: bool) -> None:
+    """Refuses, before any work, an output that exists (without --overwrite), is a folder, or lies under
+    a file."""
+    if path.is_dir():
+        raise UsageError(f"{path} is a folder")
     if path.exists() and not overwrite:
         raise UsageError(f"{path} exists (use --overwrite to replace it)")
+    parent = next((p for p in path.parents if p.exists()), None)  # the nearest one there is
+    if parent is not None and not parent.is_dir():
+        raise UsageError(f"{path}: {parent} is a file, not a folder")
 
 
 # ---- demo --------------------------------------------------------------------------------------------
@@ -168,6 +177,8 @@ def demo(args) -> int:
 def find_pairs(left: str, right: str) -> list[tuple[pathlib.Path, pathlib.Path]]:
     """Two files, two directories or two globs; directories and globs are matched by file name."""
     lp, rp = pathlib.Path(left), pathlib.Path(right)
+    if lp.is_dir() != rp.is_dir() and (lp.is_file() or rp.is_file()):
+        raise UsageError(f"{left} and {right}: give two files, two folders or two globs, not a file and a folder")
     if lp.is_file() or rp.is_file() or not any(p.is_dir() or glob.has_magic(str(p)) for p in (lp, rp)):
         for p in (lp, rp):
             if not p.is_file():
@@ -210,6 +221,10 @@ def infer(args) -> int:
     many = len(pairs) > 1 or output.is_dir() or not output.suffix
     if many:
         targets = [output / f"{lp.stem}.{args.format}" for lp, _ in pairs]
+        clashes = sorted({t.name for t in targets if targets.count(t) > 1})
+        if clashes:
+            raise UsageError(f"pairs of the same name but another suffix would both write {output / clashes[0]}: "
+                             "rename one of them")
     else:
         if output.suffix.lower() not in io.DISPARITY_WRITERS:
             raise UsageError(f"{output}: unknown output format {output.suffix!r} (use .pfm, .png or .npy)")
@@ -218,7 +233,10 @@ def infer(args) -> int:
         raise UsageError("depth goes to .pfm or .npy files (float maps); .png holds KITTI disparities")
     if args.color:
         if many:
-            raise UsageError("--color names one file: use it with a single pair")
+            raise UsageError("--color makes one picture: use it with one pair and an output file "
+                             f"(.pfm, .png or .npy; {output} names a folder)")
+        if pathlib.Path(args.color).suffix.lower() != ".png":
+            raise UsageError(f"--color {args.color}: the picture is a .png file")
         targets_and_picture = targets + [pathlib.Path(args.color)]
     else:
         targets_and_picture = targets
@@ -226,11 +244,14 @@ def infer(args) -> int:
         check_writable(target, args.overwrite)
 
     model = build_model(args)
+    calib = read_calib(args.calib) if args.calib else None
     images = []
     for lp, rp in pairs:
         left, right = io.read_image(lp), io.read_image(rp)
         if left.shape != right.shape:
             raise UsageError(f"{lp} is {left.shape[1]}x{left.shape[0]} but {rp} is {right.shape[1]}x{right.shape[0]}")
+        if calib is not None:  # its focal length is in pixels of that resolution
+            check_calib_size(calib, args.calib, left, lp)
         images.append((left, right))
     progress = _progress(len(pairs))
     for start in range(0, len(pairs), args.batch_size):
@@ -577,7 +598,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     try:
         return args.run(args)
-    except (ValueError, ImportError, FileNotFoundError, IsADirectoryError, PermissionError) as error:
+    except (ValueError, ImportError, OSError) as error:  # OSError: a missing file, a full disk, no permission
         message = str(error).splitlines()[0] if str(error) else type(error).__name__
         print(f"dcvsm: error: {message}", file=sys.stderr)
         return 2

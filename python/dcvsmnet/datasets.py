@@ -24,6 +24,7 @@ The "train" split must have ground truth for every sample; on "test" it is used 
 from __future__ import annotations
 
 import fnmatch
+import math
 import pathlib
 from dataclasses import dataclass, field
 
@@ -285,9 +286,7 @@ def load_sample(sample: StereoSample) -> dict:
         calib = read_calib(sample.extra["calib"])
         if "ndisp" in calib:
             out["ndisp"] = int(calib["ndisp"])
-        if {"width", "height"} <= calib.keys() and (int(calib["height"]), int(calib["width"])) != left.shape[:2]:
-            raise ValueError(f"{sample.extra['calib']} gives {int(calib['width'])}x{int(calib['height'])} "
-                             f"but {sample.left} is {_size(left)} (calib.txt of another resolution?)")
+        check_calib_size(calib, sample.extra["calib"], left, sample.left)
     return out
 
 
@@ -306,9 +305,17 @@ def read_calib(path) -> dict[str, float | str]:
         except ValueError:
             values[key.strip()] = value.strip()  # cam0=[...]
     for key in ("ndisp", "width", "height"):
-        if key in values and not isinstance(values[key], float):
-            raise io.UnreadableFileError(f"{path}: {key}={values[key]!r} is not a number")
+        value = values.get(key, 0.0)
+        if not isinstance(value, float) or not math.isfinite(value) or value < 0 or value != int(value):
+            raise io.UnreadableFileError(f"{path}: {key}={value!r} is not a whole number")
     return values
+
+
+def check_calib_size(calib: dict, calib_path, image: np.ndarray, image_path) -> None:
+    """A calib.txt's width and height (when it has them) must be the image's."""
+    if {"width", "height"} <= calib.keys() and (int(calib["height"]), int(calib["width"])) != image.shape[:2]:
+        raise ValueError(f"{calib_path} gives {int(calib['width'])}x{int(calib['height'])} "
+                         f"but {image_path} is {_size(image)} (calib.txt of another resolution?)")
 
 
 def _read_map(path) -> np.ndarray:

@@ -10,6 +10,7 @@ from .model import INPUT_STRIDE, DCVSMNet
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
+FLOAT_RANGE_SLACK = 0.05
 
 
 def _as_batch(name: str, image) -> tuple[torch.Tensor, bool]:
@@ -18,6 +19,8 @@ def _as_batch(name: str, image) -> tuple[torch.Tensor, bool]:
     t = torch.from_numpy(np.ascontiguousarray(image)) if isinstance(image, np.ndarray) else image
     if not isinstance(t, torch.Tensor):
         raise ValueError(f"{name} must be a numpy array or a torch.Tensor, got {type(image).__name__}")
+    if 0 in t.shape:
+        raise ValueError(f"{name} is empty: {tuple(t.shape)}")
     if t.dtype == torch.uint8:
         if t.dim() not in (3, 4) or t.shape[-1] != 3:
             raise ValueError(f"{name}: a uint8 image must be [H, W, 3] or [B, H, W, 3], got {tuple(t.shape)}")
@@ -28,6 +31,13 @@ def _as_batch(name: str, image) -> tuple[torch.Tensor, bool]:
             raise ValueError(f"{name}: a floating image must be [3, H, W] or [B, 3, H, W], got {tuple(t.shape)}")
         batched = t.dim() == 4
         t = t.reshape(-1, *t.shape[-3:]).contiguous().float()
+        low, high = t.aminmax()
+        if not (torch.isfinite(low) and torch.isfinite(high)):
+            raise ValueError(f"{name} holds NaN or infinite values")
+        # A little outside [0, 1] is resampling overshoot; 0..255 values would be a wrong scale.
+        if not (low >= -FLOAT_RANGE_SLACK and high <= 1 + FLOAT_RANGE_SLACK):
+            raise ValueError(f"{name}: a floating image must hold values in [0, 1], got {low.item():g} to "
+                             f"{high.item():g} (divide 0..255 images by 255, or pass them as uint8)")
     else:
         raise ValueError(f"{name} must be uint8 (0..255) or floating (0..1), got {t.dtype}")
     return t, batched
@@ -63,6 +73,8 @@ def predict(model: DCVSMNet, left, right):
     `model` in eval mode (its mode is restored after) and cropped back.
     Returns [H, W] or [B, H, W] float32: a numpy array for numpy input, else a tensor on left's device.
     """
+    if not isinstance(model, torch.nn.Module) or next(model.parameters(), None) is None:
+        raise ValueError(f"model must be a DCVSMNet (or one from optimize_for_inference), got {type(model).__name__}")
     lt, batched = _as_batch("left", left)
     rt, _ = _as_batch("right", right)
     if lt.shape != rt.shape:

@@ -7,11 +7,11 @@ its validation curve), stored in float16 and loaded as float32.
 
 from __future__ import annotations
 
-import dataclasses
 import pathlib
 
 from .backend import OpSet
 from .checkpoint import load_checkpoint
+from .inference import parse_device
 from .model import DCVSMNet
 
 WEIGHTS = pathlib.Path(__file__).parent / "weights" / "dcvsmnet_procedural.pt"
@@ -27,11 +27,7 @@ def load_pretrained(max_disp: int = 192, ops: str | OpSet = "ext", device="cpu")
     max_disp: the disparity range to search (a multiple of 32). The weights do not depend on it (the
     3-D convolutions slide along the disparity axis), so a smaller range is faster on small scenes.
     """
+    device = parse_device(device) if isinstance(device, str) else device
     if not has_pretrained():
         raise FileNotFoundError(f"no pretrained weights in this installation ({WEIGHTS} is missing)")
-    shipped = load_checkpoint(WEIGHTS, ops=ops)
-    if max_disp == shipped.config.max_disp:
-        return shipped.to(device)
-    model = DCVSMNet.from_config(dataclasses.replace(shipped.config, max_disp=max_disp), ops=ops)
-    model.load_state_dict(shipped.state_dict())
-    return model.eval().to(device)
+    return load_checkpoint(WEIGHTS, ops=ops, max_disp=max_disp).to(device)

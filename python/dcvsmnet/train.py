@@ -46,6 +46,7 @@ BEST_FILE = "best.pt"  # the weights with the lowest validation EPE (our checkpo
 FINAL_FILE = "final.pt"
 LOG_FILE = "log.jsonl"
 CURVES_FILE = "curves.png"
+RUN_FILES = (STATE_FILE, BEST_FILE, FINAL_FILE, LOG_FILE, CURVES_FILE)  # what a run writes
 
 
 @dataclass(frozen=True)
@@ -276,8 +277,8 @@ class Trainer:
         self.output = pathlib.Path(config.output_dir)
         torch.manual_seed(config.seed)  # the same initial weights on every replica
         if config.init:
-            model = load_checkpoint(config.init, variant=DCVSMNetConfig(tuple(config.cost_volumes), config.max_disp),
-                                    ops=config.ops)
+            model = load_checkpoint(config.init, variant=DCVSMNetConfig(tuple(config.cost_volumes)),
+                                    ops=config.ops, max_disp=config.max_disp)
         else:
             model = DCVSMNet(tuple(config.cost_volumes), config.max_disp, ops=config.ops)
         self.model = model.to(self.process.device).train()
@@ -442,7 +443,13 @@ class Trainer:
         path = self.output / STATE_FILE
         if not path.is_file():
             raise ValueError(f"--resume: no {STATE_FILE} in {self.output}")
-        state = torch.load(path, map_location="cpu", weights_only=False)
+        try:
+            state = torch.load(path, map_location="cpu", weights_only=False)  # RNG states are not tensors
+        except Exception as exc:
+            raise ValueError(f"--resume: cannot read {path}: {exc}") from exc
+        missing = sorted(self.state().keys() - (state.keys() if isinstance(state, dict) else set()))
+        if missing:
+            raise ValueError(f"--resume: {path} is not a training state (no {', '.join(missing)})")
         # A field added since that state was saved counts as its default (the run had it so).
         defaults = {f.name: f.default for f in dataclasses.fields(TrainConfig)}
         saved = {**defaults, **state["config"], "world_size": state["world_size"]}
@@ -483,12 +490,16 @@ class Trainer:
     # -- the run
     def run(self) -> dict:
         c = self.config
+        if self.output.exists() and not self.output.is_dir():
+            raise ValueError(f"--output-dir {self.output} is a file, not a folder")
         self.output.mkdir(parents=True, exist_ok=True)
         if c.resume:
             self.load_state()
-        elif (self.output / STATE_FILE).exists():  # every process looks, so that all stop
-            raise ValueError(f"{self.output} holds a run already: pass --resume to continue it "
-                             "or choose another --output-dir")
+        else:  # a new run replaces none of an earlier one's files; every process looks, so that all stop
+            earlier = [name for name in RUN_FILES if (self.output / name).exists()]
+            if earlier:
+                raise ValueError(f"{self.output} holds a run already ({', '.join(earlier)}): pass --resume to "
+                                 "continue it or choose another --output-dir")
         self._rewrite_log()
         steps = self.steps_per_epoch()
         clock, samples = time.perf_counter(), 0
