@@ -20,7 +20,7 @@ inline void check_same_device_dtype(const char* op, const at::Tensor& a, const a
                    a.scalar_type(), " and ", b.scalar_type());
 }
 
-// left, right: [B, C, H, W] of one shape; max_disp >= 1; num_groups (if > 0) divides C.
+// left, right: [B, C, H, W] of one shape, C >= 1; max_disp >= 1; num_groups (if > 0) divides C.
 inline void check_feature_pair(const char* op, const at::Tensor& left, const at::Tensor& right, int64_t max_disp,
                                int64_t num_groups) {
   check_floating(op, "left", left, 4);
@@ -29,6 +29,7 @@ inline void check_feature_pair(const char* op, const at::Tensor& left, const at:
   TORCH_CHECK_VALUE(left.sizes() == right.sizes(), op, ": left and right must have one shape, got ",
                     left.sizes(), " and ", right.sizes());
   TORCH_CHECK_VALUE(max_disp >= 1, op, ": max_disp must be >= 1, got ", max_disp);
+  TORCH_CHECK_VALUE(left.size(1) >= 1, op, ": left and right must have at least one channel");
   TORCH_CHECK_VALUE(num_groups >= 1 && left.size(1) % num_groups == 0, op, ": num_groups (", num_groups,
                     ") must be >= 1 and divide C (", left.size(1), ")");
 }
@@ -46,6 +47,22 @@ inline void check_volume_grad(const char* op, const at::Tensor& grad, const at::
 inline void check_topk(const char* op, const at::Tensor& cost, int64_t k) {
   check_floating(op, "cost", cost, 4);
   TORCH_CHECK_VALUE(k >= 1 && k <= cost.size(1), op, ": k must be in [1, D=", cost.size(1), "], got ", k);
+}
+
+// The backward's inputs: grad_disparity [B, 1, H, W] of probs' dtype, indices (int64) shaped like probs
+// [B, k, H, W], max_disp >= 0 (indices outside [0, max_disp) are refused or skipped by the kernels).
+inline void check_topk_backward(const char* op, const at::Tensor& grad, const at::Tensor& indices,
+                                const at::Tensor& probs, int64_t max_disp) {
+  check_floating(op, "grad_disparity", grad, 4);
+  check_floating(op, "probs", probs, 4);
+  check_same_device_dtype(op, grad, probs);
+  TORCH_CHECK_TYPE(indices.scalar_type() == at::kLong, op, ": indices must be int64");
+  TORCH_CHECK_VALUE(indices.device() == probs.device(), op, ": inputs must be on one device");
+  TORCH_CHECK_VALUE(indices.sizes() == probs.sizes(), op, ": indices and probs differ");
+  const int64_t B = probs.size(0), H = probs.size(2), W = probs.size(3);
+  TORCH_CHECK_VALUE(grad.sizes() == at::IntArrayRef({B, 1, H, W}), op, ": grad_disparity must be [B, 1, H, W] = [",
+                    B, ", 1, ", H, ", ", W, "], got ", grad.sizes());
+  TORCH_CHECK_VALUE(max_disp >= 0, op, ": max_disp must be >= 0, got ", max_disp);
 }
 
 inline void check_upsample(const char* op, const at::Tensor& disparity, const at::Tensor& weights) {

@@ -15,6 +15,7 @@
 
 #include <ATen/ATen.h>
 
+#include <algorithm>
 #include <cstdint>
 
 #include "checks.h"
@@ -77,7 +78,10 @@ DCVSM_HOST_DEVICE void output_1d(T m0, T m1, T m2, T m3, T m4, T m5, T& s0, T& s
 }
 
 struct Geometry {
-  int64_t N, C, K, H, W, d, tiles_y, tiles_x, tiles;
+  int64_t N, C, K, H, W, d;  // d: the dilation, at most max(H, W) (see geometry())
+  int64_t phases_y, phases_x;  // phases that hold pixels: min(d, H) by min(d, W)
+  int64_t tiles_y, tiles_x;    // tiles per phase (of the largest phase)
+  int64_t tiles;               // in all: N * phases_y * phases_x * tiles_y * tiles_x
 };
 
 // Tile `index` of the image n, phase (py, px), tile row ty and column tx within that phase's sub-grid.
@@ -89,9 +93,9 @@ DCVSM_HOST_DEVICE Tile tile_at(const Geometry& g, int64_t index) {
   Tile t;
   t.tx = index % g.tiles_x;
   t.ty = (index /= g.tiles_x) % g.tiles_y;
-  t.px = (index /= g.tiles_y) % g.d;
-  t.py = (index /= g.d) % g.d;
-  t.n = index / g.d;
+  t.px = (index /= g.tiles_y) % g.phases_x;
+  t.py = (index /= g.phases_x) % g.phases_y;
+  t.n = index / g.phases_y;
   return t;
 }
 
@@ -120,11 +124,13 @@ inline Geometry geometry(const char* op, const at::Tensor& x, const at::Tensor& 
                       ", ", H, ", ", W, "], got ", residual->sizes());
   }
   TORCH_CHECK_VALUE(C >= 1, op, ": x must have at least one channel");
-  Geometry g{N, C, K, H, W, dilation, 0, 0, 0};
-  const int64_t phase_h = (H + dilation - 1) / dilation, phase_w = (W + dilation - 1) / dilation;
-  g.tiles_y = (phase_h + kTile - 1) / kTile;
-  g.tiles_x = (phase_w + kTile - 1) / kTile;
-  g.tiles = N * dilation * dilation * g.tiles_y * g.tiles_x;
+  // A dilation beyond max(H, W) reaches only padding, as max(H, W) does; phase rows py >= H (columns
+  // px >= W) hold no pixel. So the work stays that of the image's tiles whatever the dilation.
+  const int64_t d = std::min(dilation, std::max<int64_t>({H, W, 1}));
+  Geometry g{N, C, K, H, W, d, std::min(d, H), std::min(d, W), 0, 0, 0};
+  g.tiles_y = ((H + d - 1) / d + kTile - 1) / kTile;
+  g.tiles_x = ((W + d - 1) / d + kTile - 1) / kTile;
+  g.tiles = N * g.phases_y * g.phases_x * g.tiles_y * g.tiles_x;
   return g;
 }
 

@@ -39,13 +39,15 @@ def check_positive_int(name: str, value) -> None:
 
 
 def check_feature_pair(left, right, max_disp) -> None:
-    """left, right: Tensor[B, C, H, W] of equal shape; max_disp >= 1 (it may exceed W)."""
+    """left, right: Tensor[B, C, H, W] of equal shape, C >= 1; max_disp >= 1 (it may exceed W)."""
     check_tensor("left", left, 4)
     check_tensor("right", right, 4)
     check_same("left", left, "right", right)
     if left.shape != right.shape:
         raise ValueError(f"left and right must have the same shape, got {tuple(left.shape)} and {tuple(right.shape)}")
     check_positive_int("max_disp", max_disp)
+    if left.shape[1] == 0:
+        raise ValueError("left and right must have at least one channel (C = 0)")
 
 
 def check_groups(channels: int, num_groups) -> None:

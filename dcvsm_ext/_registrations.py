@@ -70,7 +70,9 @@ def _(disparity, weights):
 
 @torch.library.register_fake("dcvsm_ext::context_upsample_backward")
 def _(grad_upsampled, disparity, weights):
-    return torch.empty_like(disparity), torch.empty_like(weights)
+    # Contiguous, as the kernels return them (empty_like would keep a channels-last weights' strides).
+    return (torch.empty(disparity.shape, dtype=disparity.dtype, device=disparity.device),
+            torch.empty(weights.shape, dtype=weights.dtype, device=weights.device))
 
 
 # Autograd. Each formula saves what its backward op takes; the volumes save their inputs.
@@ -134,6 +136,21 @@ def _upsample_backward(ctx, grad_upsampled):
 torch.library.register_autograd("dcvsm_ext::context_upsample", _upsample_backward, setup_context=_upsample_setup)
 
 
+def _no_double_backward(name):
+    def backward(ctx, *grads):
+        raise RuntimeError(f"dcvsm_ext.{name}: the gradient of its gradient (double backward) is not implemented; "
+                           f"dcvsm_ext.reference.{name} has it")
+
+    return backward
+
+
+# Differentiating a backward op (create_graph=True, then a second grad) raises instead of giving zeros.
+for _name in ("gwc_volume", "gwc_subtract_volume", "norm_correlation_volume", "concat_volume", "topk_regression",
+              "context_upsample"):
+    torch.library.register_autograd(f"dcvsm_ext::{_name}_backward", _no_double_backward(_name),
+                                    setup_context=_no_context)
+
+
 @torch.library.register_fake("dcvsm_ext::conv_epilogue")
 def _(x, bias, residual, negative_slope):
     # The layout rule of epilogue_args (csrc/epilogue.h): x's own if dense channels-last, else contiguous.
@@ -149,11 +166,19 @@ def _epilogue_setup(ctx, inputs, output):
     ctx.save_for_backward(output if negative_slope is not None else None)
 
 
+def _activation_backward(grad, out, negative_slope):
+    """The gradient through F.relu (slope 0) or F.leaky_relu, from the output: with a slope >= 0 it is > 0
+    exactly where the activation's input is. At NaN, as torch: relu passes the gradient, leaky_relu scales it."""
+    if negative_slope is None:
+        return grad
+    if negative_slope == 0:
+        return torch.where(out <= 0, torch.zeros_like(grad), grad)
+    return torch.where(out > 0, grad, grad * negative_slope)
+
+
 def _epilogue_backward(ctx, grad):
-    # With a slope >= 0 the output is > 0 exactly where the activation's input is: LeakyReLU's mask.
     (out,) = ctx.saved_tensors
-    if ctx.negative_slope is not None:
-        grad = torch.where(out > 0, grad, grad * ctx.negative_slope)
+    grad = _activation_backward(grad, out, ctx.negative_slope)
     grad_bias = grad.sum(dim=[0, *range(2, grad.dim())])
     return grad, grad_bias, grad if ctx.has_residual else None, None
 
@@ -176,11 +201,13 @@ def _winograd_setup(ctx, inputs, output):
 def _winograd_backward(ctx, grad):
     # The activation's mask as in conv_epilogue's backward, then PyTorch's own convolution backward.
     x, weight, out = ctx.saved_tensors
-    if ctx.negative_slope is not None:
-        grad = torch.where(out > 0, grad, grad * ctx.negative_slope)
-    d = ctx.dilation
-    grad_x, grad_weight, _ = torch.ops.aten.convolution_backward(
-        grad, x, weight, None, [1, 1], [d, d], [d, d], False, [0, 0], 1, [True, True, False])
+    grad = _activation_backward(grad, out, ctx.negative_slope)
+    d = min(ctx.dilation, max(*x.shape[-2:], 1))  # as the kernel: beyond max(H, W) it reaches only padding
+    if grad.numel() == 0 or x.numel() == 0:  # aten's backward refuses empty images
+        grad_x, grad_weight = torch.zeros_like(x), torch.zeros_like(weight)
+    else:
+        grad_x, grad_weight, _ = torch.ops.aten.convolution_backward(
+            grad, x, weight, None, [1, 1], [d, d], [d, d], False, [0, 0], 1, [True, True, False])
     return grad_x, grad_weight, grad.sum(dim=[0, 2, 3]), grad if ctx.has_residual else None, None, None
 
 

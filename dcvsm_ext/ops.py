@@ -102,7 +102,9 @@ def conv3x3_winograd(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor, 
     TF32 switches say (it is for float32 at full precision: with TF32 on, cuDNN is faster). Made for
     inference, but differentiable (its backward is PyTorch's convolution backward). The transforms round
     differently from direct convolution: float32 results are ~5e-6 relative from exact (direct
-    convolution's ~1e-6; float64: ~1e-14).
+    convolution's ~1e-6; float64: ~1e-14). They also scale values by up to ~100 and mix a tile's 6x6
+    inputs: a NaN or inf input makes its whole 4x4 output tiles NaN (direct convolution: the 3x3 around
+    it), and float32 inputs near 1e36 may overflow where direct convolution would not.
 
     x: Tensor[B, C, H, W]; weight: Tensor[K, C, 3, 3]; bias: Tensor[K]; residual: None or Tensor[B, K, H, W]
     -> Tensor[B, K, H, W], channels-last (NHWC; an NHWC x is read without a copy).

@@ -35,6 +35,8 @@ VOLUME_ERRORS = [
     ("norm_correlation_volume", (L, feats(1, 8, 4), 4), ValueError, "right must be a 4-D tensor"),
     ("norm_correlation_volume", (L, R, 0), ValueError, "max_disp must be >= 1"),
     ("concat_volume", (L.long(), R.long(), 4), TypeError, "left must be a floating tensor"),
+    ("gwc_volume", (feats(1, 0, 4, 6), feats(1, 0, 4, 6), 4, 1), ValueError, "at least one channel (C = 0)"),
+    ("norm_correlation_volume", (feats(1, 0, 4, 6), feats(1, 0, 4, 6), 4), ValueError, "at least one channel"),
     ("concat_volume", (L, feats(1, 4, 4, 6), 4), ValueError, "left and right must have the same shape"),
     ("topk_regression", (feats(1, 5, 4, 6), 0), ValueError, "k must be >= 1, got 0"),
     ("topk_regression", (feats(1, 5, 4, 6), 6), ValueError, "k (6) must be at most the number of disparities D (5)"),
@@ -74,6 +76,16 @@ RAW_ERRORS = [
     ("gwc_volume_backward", (feats(1, 2, 4, 4, 5), L, R, 4, 2), "grad_volume has shape"),
     ("topk_regression_backward", (feats(1, 1, 4, 6), torch.full((1, 2, 4, 6), 9), feats(1, 2, 4, 6), 5),
      "index 9 outside [0, 5)"),
+    # a grad smaller than probs would be read past its end
+    ("topk_regression_backward", (feats(1, 1, 1, 1), torch.zeros(1, 2, 64, 64, dtype=torch.long),
+                                  feats(1, 2, 64, 64), 5), "grad_disparity must be [B, 1, H, W] = [1, 1, 64, 64]"),
+    ("topk_regression_backward", (feats(1, 1, 4, 6).double(), torch.zeros(1, 2, 4, 6, dtype=torch.long),
+                                  feats(1, 2, 4, 6), 5), "inputs must have one dtype"),
+    ("topk_regression_backward", (feats(1, 1, 4, 6), torch.zeros(1, 2, 4, 6, dtype=torch.long),
+                                  feats(1, 2, 4, 6), -1), "max_disp must be >= 0"),
+    ("gwc_volume", (feats(1, 0, 4, 6), feats(1, 0, 4, 6), 4, 1), "at least one channel"),
+    ("context_upsample_backward", (feats(1, 12, 16).double(), feats(1, 1, 3, 4), feats(1, 9, 12, 16)),
+     "inputs must have one dtype"),
     ("context_upsample_backward", (feats(1, 12, 15), feats(1, 1, 3, 4), feats(1, 9, 12, 16)),
      "grad_upsampled must be [B, 4h, 4w]"),
 ]
@@ -84,3 +96,25 @@ def test_raw_ops_check_their_arguments(op, args, message):
     with pytest.raises((ValueError, TypeError, RuntimeError)) as info:
         getattr(torch.ops.dcvsm_ext, op)(*args)
     assert message in str(info.value)
+
+
+@pytest.mark.parametrize("op, args", [
+    ("gwc_volume", (feats(1, 4, 2, 6), feats(1, 4, 2, 6), 3, 2)),
+    ("gwc_subtract_volume", (feats(1, 4, 2, 6), feats(1, 4, 2, 6), 3, 2)),
+    ("norm_correlation_volume", (feats(1, 4, 2, 6), feats(1, 4, 2, 6), 3)),
+    ("concat_volume", (feats(1, 4, 2, 6), feats(1, 4, 2, 6), 3)),
+    ("topk_regression", (feats(1, 5, 2, 3), 2)),
+    ("context_upsample", (feats(1, 1, 2, 3), feats(1, 9, 8, 12))),
+])
+def test_double_backward_raises_instead_of_giving_zeros(op, args):
+    """A gradient of a gradient is the reference's job: the fused op says so rather than returning zeros."""
+    args = tuple(a.double().requires_grad_() if isinstance(a, torch.Tensor) else a for a in args)
+    out = getattr(dcvsm_ext, op)(*args)
+    first = out[0] if isinstance(out, tuple) else out
+    (grad,) = torch.autograd.grad(first.pow(2).sum(), args[0], create_graph=True)
+    with pytest.raises(RuntimeError, match=f"dcvsm_ext.{op}: the gradient of its gradient .* not implemented"):
+        torch.autograd.grad(grad.pow(2).sum(), [a for a in args if isinstance(a, torch.Tensor)])
+    reference_out = getattr(reference, op)(*args)  # which has it
+    first = reference_out[0] if isinstance(reference_out, tuple) else reference_out
+    (grad,) = torch.autograd.grad(first.pow(2).sum(), args[0], create_graph=True)
+    torch.autograd.grad(grad.pow(2).sum(), args[0], allow_unused=True)

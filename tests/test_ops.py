@@ -198,6 +198,36 @@ def test_topk_regression_prefers_smaller_disparity_at_ties():
     assert indices.flatten().tolist() == [2, 0, 1]
 
 
+@pytest.mark.parametrize("device", devices())
+@pytest.mark.parametrize("k", [1, 2, 12])  # on CUDA: the register lists (k <= 8) and the selection passes
+def test_topk_regression_ranks_nan_first_as_the_reference(device, k):
+    """A NaN cost ranks above every other (as torch.topk): that pixel's disparity is NaN, as the
+    reference's, and the other pixels are untouched."""
+    cost = torch.randn(2, 16, 3, 4, dtype=torch.float64, generator=torch.Generator().manual_seed(8)).to(device)
+    cost[0, 5, 1, 2] = float("nan")
+    cost[1, 0, 0, 0] = cost[1, 15, 0, 0] = float("nan")
+    cost[1, :, 2, 3] = float("nan")
+    got, expected = dcvsm_ext.topk_regression(cost, k), reference.topk_regression(cost, k)
+    nan = torch.zeros_like(got, dtype=torch.bool)
+    nan[0, 0, 1, 2] = nan[1, 0, 0, 0] = nan[1, 0, 2, 3] = True
+    assert torch.equal(got.isnan(), nan) and torch.equal(expected.isnan(), nan)
+    torch.testing.assert_close(got[~nan], expected[~nan], rtol=0, atol=1e-12)
+    _, indices, _ = torch.ops.dcvsm_ext.topk_regression(cost, k)
+    assert indices[0, 0, 1, 2] == 5 and indices[1, 0, 0, 0] == 0  # the NaN first, the smaller index at ties
+    assert indices[1, :, 2, 3].tolist() == list(range(k))
+
+
+def test_compiled_context_upsample_backward_with_channels_last_weights():
+    disparity = torch.rand(1, 1, 2, 3, dtype=torch.float64, requires_grad=True)
+    weights = torch.rand(1, 9, 8, 12, dtype=torch.float64).contiguous(memory_format=torch.channels_last)
+    weights.requires_grad_()
+    f = torch.compile(lambda d, w: dcvsm_ext.context_upsample(d, w).pow(2).sum(), fullgraph=True, backend="aot_eager")
+    got = torch.autograd.grad(f(disparity, weights), (disparity, weights))
+    expected = torch.autograd.grad(dcvsm_ext.context_upsample(disparity, weights).pow(2).sum(), (disparity, weights))
+    for g, e in zip(got, expected):
+        torch.testing.assert_close(g, e, rtol=0, atol=0)
+
+
 def test_empty_batch():
     args, _ = make_inputs("gwc_volume", dict(b=1, c=4, g=2, d=3, h=2, w=5), torch.float32, "cpu")
     left, right = args[0][:0], args[1][:0]

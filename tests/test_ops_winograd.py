@@ -174,6 +174,42 @@ def test_bad_arguments_fail_clearly(impl, args, error, match):
         impl.conv3x3_winograd(*args)
 
 
+def test_any_dilation_costs_the_tiles_of_the_image():
+    """A dilation beyond the image reaches only padding: the op answers at once, as the reference, instead of
+    tiling dilation**2 empty phases (or overflowing their count into an unwritten output)."""
+    x, weight, bias, residual = inputs((1, 2, 8, 5), 3, torch.float64, seed=9)
+    for dilation in (7, 8, 9, 10**5, 2**32, 2**62):
+        expected = reference.conv3x3_winograd(x, weight, bias, residual, 0.1, min(dilation, 8))
+        got = dcvsm_ext.conv3x3_winograd(x, weight, bias, residual, 0.1, dilation)
+        torch.testing.assert_close(got, expected, rtol=0, atol=1e-12)
+    args = [t.clone().requires_grad_() for t in (x, weight, bias)]
+    assert torch.autograd.gradcheck(lambda *a: dcvsm_ext.conv3x3_winograd(*a, None, None, 2**40), args)
+
+
+def test_empty_images_have_empty_gradients():
+    for shape, out_channels in [((1, 2, 0, 4), 3), ((1, 2, 4, 4), 0), ((0, 2, 4, 4), 3)]:
+        x, weight, bias, _ = inputs(shape, out_channels, torch.float64, seed=10, residual=False)
+        args = [t.requires_grad_() for t in (x, weight, bias)]
+        out = dcvsm_ext.conv3x3_winograd(*args)
+        grads = torch.autograd.grad(out.sum(), args)
+        assert [g.shape for g in grads] == [a.shape for a in args] and all((g == 0).all() for g in grads)
+
+
+def test_relu_gradient_at_nan_is_torchs():
+    """ReLU passes the gradient at a NaN output (torch.relu's rule), LeakyReLU scales it (torch's)."""
+    x = torch.zeros(1, 1, 4, 4, dtype=torch.float64)
+    weight, bias = torch.zeros(2, 1, 3, 3, dtype=torch.float64), torch.zeros(2, dtype=torch.float64)
+    residual = torch.tensor([float("nan"), -1.0], dtype=torch.float64).view(1, 2, 1, 1).expand(1, 2, 4, 4).contiguous()
+    for slope in (0.0, 0.5):
+        for impl in (dcvsm_ext, reference):
+            r = residual.clone().requires_grad_()
+            (grad,) = torch.autograd.grad(impl.conv3x3_winograd(x, weight, bias, r, slope).sum(), r)
+            assert (grad[0, 0] == (1.0 if slope == 0 else slope)).all(), (impl, slope)
+            r = residual.clone().requires_grad_()
+            (grad,) = torch.autograd.grad(impl.conv_epilogue(r, torch.zeros(2, dtype=torch.float64), None, slope).sum(), r)
+            assert (grad[0, 0] == (1.0 if slope == 0 else slope)).all(), (impl, slope)
+
+
 def test_raw_op_checks_its_arguments():
     """The C++ op checks too, so a direct call can never read out of bounds."""
     with pytest.raises(ValueError, match="weight must be"):

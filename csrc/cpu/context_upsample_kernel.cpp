@@ -60,6 +60,7 @@ std::tuple<at::Tensor, at::Tensor> context_upsample_backward(const at::Tensor& g
   const int64_t B = disparity_in.size(0), h = disparity_in.size(2), w = disparity_in.size(3), Hu = 4 * h, Wu = 4 * w;
   TORCH_CHECK_VALUE(grad_in.sizes() == at::IntArrayRef({B, Hu, Wu}), "context_upsample_backward: grad_upsampled ",
                     "must be [B, 4h, 4w], got ", grad_in.sizes());
+  check_same_device_dtype("context_upsample_backward", grad_in, disparity_in);
   const auto grad = grad_in.contiguous(), disparity = disparity_in.contiguous(), weights = weights_in.contiguous();
   auto grad_disparity = at::empty_like(disparity);
   auto grad_weights = cpu::empty_output(weights.sizes(), weights.options());

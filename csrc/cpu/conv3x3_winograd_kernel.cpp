@@ -81,20 +81,21 @@ void winograd(const Geometry& g, const T* x, const at::Tensor& u_all, const T* b
         for (int64_t i = 0; i < kPatch; ++i) {
           const T* row = rows.data() + i * kPatch * C;
           const T* in[kPatch] = {row, row + C, row + 2 * C, row + 3 * C, row + 4 * C, row + 5 * C};
-          input_rows(in, v.data() + (i * kPatch * kBlockTiles + t) * C, kBlockTiles * C, C);  // V[6i + j][t][c]
+          input_rows(in, v.data() + (i * kPatch * count + t) * C, count * C, C);  // V[6i + j][t][c]
         }
       }
       // M[p] (count x K) = V[p] (count x C) @ U[p] (C x K): one batched product over the 36 points (inside
-      // parallel_for it runs on this thread).
-      auto v_block = at::from_blob(v.data(), {kPoints, count, C}, {kBlockTiles * C, C, 1}, u_all.options());
-      auto m_block = at::from_blob(m.data(), {kPoints, count, K}, {kBlockTiles * K, K, 1}, u_all.options());
+      // parallel_for it runs on this thread). Contiguous operands: bmm_out takes a slow path for a strided
+      // output (a partial last block in strides of kBlockTiles took 0.5 s on 2 threads).
+      auto v_block = at::from_blob(v.data(), {kPoints, count, C}, u_all.options());
+      auto m_block = at::from_blob(m.data(), {kPoints, count, K}, u_all.options());
       at::bmm_out(m_block, v_block, u_all);
       // Output transform, epilogue, store.
       for (int64_t t = 0; t < count; ++t) {
         const auto [n, py, px, ty, tx] = tile_at(g, first + t);
         for (int64_t j = 0; j < kPatch; ++j) {  // along rows, for each column j: cols[a][j][k]
           const T* in[kPatch];
-          for (int64_t i = 0; i < kPatch; ++i) in[i] = m.data() + ((i * kPatch + j) * kBlockTiles + t) * K;
+          for (int64_t i = 0; i < kPatch; ++i) in[i] = m.data() + ((i * kPatch + j) * count + t) * K;
           T* res[kTile] = {cols.data() + j * K, cols.data() + (kPatch + j) * K, cols.data() + (2 * kPatch + j) * K,
                            cols.data() + (3 * kPatch + j) * K};
           output_rows(in, res, K);

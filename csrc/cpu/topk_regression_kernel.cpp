@@ -8,6 +8,7 @@
 #include <vector>
 
 #include "../checks.h"
+#include "../topk_order.h"
 
 namespace dcvsm_ext {
 namespace {
@@ -46,7 +47,7 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> topk_regression(const at::Tensor&
             int64_t* __restrict__ bi = best_idx.data() + j * W;
             for (int64_t x = 0; x < W; ++x) {
               // Equal costs keep disparity order, also when a displaced cost moves down a rank.
-              const bool take = carry[x] > bv[x] || (carry[x] == bv[x] && carry_idx[x] < bi[x]);
+              const bool take = ranks_before(carry[x], carry_idx[x], bv[x], bi[x]);
               const scalar_t v = bv[x];
               const int64_t i = bi[x];
               bv[x] = take ? carry[x] : v;
@@ -79,10 +80,7 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> topk_regression(const at::Tensor&
 // d disparity / d cost[i_j] = p_j (i_j - disparity): each task writes one (batch, row) of every plane.
 at::Tensor topk_regression_backward(const at::Tensor& grad_in, const at::Tensor& indices_in,
                                     const at::Tensor& probs_in, int64_t max_disp) {
-  check_floating("topk_regression_backward", "grad_disparity", grad_in, 4);
-  check_floating("topk_regression_backward", "probs", probs_in, 4);
-  TORCH_CHECK_TYPE(indices_in.scalar_type() == at::kLong, "topk_regression_backward: indices must be int64");
-  TORCH_CHECK_VALUE(indices_in.sizes() == probs_in.sizes(), "topk_regression_backward: indices and probs differ");
+  check_topk_backward("topk_regression_backward", grad_in, indices_in, probs_in, max_disp);
   const auto grad = grad_in.contiguous(), indices = indices_in.contiguous(), probs = probs_in.contiguous();
   const int64_t B = probs.size(0), k = probs.size(1), H = probs.size(2), W = probs.size(3), D = max_disp;
   auto grad_cost = at::zeros({B, D, H, W}, grad.options());

@@ -1,14 +1,15 @@
 // Top-k soft regression on the GPU, one thread per pixel. For k <= 8 one pass over the disparities
 // keeps the K >= k largest costs in registers (a branch-free sorted insertion, K = 2 or 8, so that the
 // usual k = 2 does 2 steps a disparity, not 8); for larger k each of k passes picks the next cost in
-// the order (cost descending, index ascending), so no list is kept. A softmax over the k costs then
-// weights their disparity indices. The backward thread of a pixel writes that pixel's whole column of
+// the order of ../topk_order.h (cost descending, index ascending, NaN first), so no list is kept. A
+// softmax over the k costs then weights their disparity indices. The backward thread of a pixel writes that pixel's whole column of
 // grad_cost, so no two threads touch one element.
 #include <torch/library.h>
 
 #include <limits>
 
 #include "../checks.h"
+#include "../topk_order.h"
 #include "cuda_utils.cuh"
 
 namespace dcvsm_ext {
@@ -82,7 +83,7 @@ __global__ void topk_forward_kernel(const scalar_t* __restrict__ cost, scalar_t*
         int vi = d0 + u;
 #pragma unroll
         for (int j = 0; j < K; ++j) {
-          const bool take = v > best[j] || (v == best[j] && vi < best_index[j]);
+          const bool take = ranks_before(v, vi, best[j], best_index[j]);
           const acc_t kept = best[j];
           const int kept_index = best_index[j];
           best[j] = take ? v : kept;
@@ -103,8 +104,8 @@ __global__ void topk_forward_kernel(const scalar_t* __restrict__ cost, scalar_t*
       bool found = false;
       for (int d = 0; d < disparities; ++d) {
         const acc_t v = static_cast<acc_t>(c[d * plane]);
-        const bool after = v < previous || (v == previous && d > previous_index);
-        if (after && (!found || v > top)) {
+        const bool after = j == 0 || ranks_before(previous, previous_index, v, d);
+        if (after && (!found || ranks_before(v, d, top, top_index))) {
           top = v;
           top_index = d;
           found = true;
@@ -171,16 +172,9 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> topk_regression(const at::Tensor&
 at::Tensor topk_regression_backward(const at::Tensor& grad_in, const at::Tensor& indices_in,
                                     const at::Tensor& probs_in, int64_t max_disp) {
   const char* op = "topk_regression_backward";
-  check_floating(op, "grad_disparity", grad_in, 4);
-  check_floating(op, "probs", probs_in, 4);
-  TORCH_CHECK_TYPE(indices_in.scalar_type() == at::kLong, op, ": indices must be int64");
-  TORCH_CHECK_VALUE(indices_in.sizes() == probs_in.sizes(), op, ": indices and probs differ");
-  const int64_t B = probs_in.size(0), k = probs_in.size(1), H = probs_in.size(2), W = probs_in.size(3);
-  TORCH_CHECK_VALUE(grad_in.sizes() == at::IntArrayRef({B, 1, H, W}), op, ": grad_disparity must be [B, 1, H, W] = [",
-                    B, ", 1, ", H, ", ", W, "], got ", grad_in.sizes());
-  TORCH_CHECK_VALUE(max_disp >= 0, op, ": max_disp must be >= 0, got ", max_disp);
+  check_topk_backward(op, grad_in, indices_in, probs_in, max_disp);
   for (const auto* t : {&grad_in, &indices_in, &probs_in}) cuda::check_cuda(op, "every input", *t);
-  check_same_device_dtype(op, grad_in, probs_in);
+  const int64_t B = probs_in.size(0), k = probs_in.size(1), H = probs_in.size(2), W = probs_in.size(3);
   const c10::cuda::CUDAGuard guard(grad_in.device());
   const auto grad = grad_in.contiguous(), indices = indices_in.contiguous(), probs = probs_in.contiguous();
   const int64_t pixels = B * H * W;
