@@ -180,7 +180,8 @@ def user_errors(tmp_path):
 def calib(folder, name, **fields):
     """A Middlebury calib.txt (focal 100 px, baseline 50) with extra fields."""
     path = folder / f"calib_{name}.txt"
-    path.write_text("cam0=[100 0 48; 0 100 32; 0 0 1]\nbaseline=50\n" + "".join(f"{k}={v}\n" for k, v in fields.items()))
+    extra = "".join(f"{k}={v}\n" for k, v in fields.items())
+    path.write_text("cam0=[100 0 48; 0 100 32; 0 0 1]\nbaseline=50\n" + extra)
     return path
 
 

@@ -206,7 +206,8 @@ def test_relu_gradient_at_nan_is_torchs():
             (grad,) = torch.autograd.grad(impl.conv3x3_winograd(x, weight, bias, r, slope).sum(), r)
             assert (grad[0, 0] == (1.0 if slope == 0 else slope)).all(), (impl, slope)
             r = residual.clone().requires_grad_()
-            (grad,) = torch.autograd.grad(impl.conv_epilogue(r, torch.zeros(2, dtype=torch.float64), None, slope).sum(), r)
+            out = impl.conv_epilogue(r, torch.zeros(2, dtype=torch.float64), None, slope)
+            (grad,) = torch.autograd.grad(out.sum(), r)
             assert (grad[0, 0] == (1.0 if slope == 0 else slope)).all(), (impl, slope)
 
 

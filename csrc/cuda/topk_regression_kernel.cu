@@ -2,8 +2,8 @@
 // keeps the K >= k largest costs in registers (a branch-free sorted insertion, K = 2 or 8, so that the
 // usual k = 2 does 2 steps a disparity, not 8); for larger k each of k passes picks the next cost in
 // the order of ../topk_order.h (cost descending, index ascending, NaN first), so no list is kept. A
-// softmax over the k costs then weights their disparity indices. The backward thread of a pixel writes that pixel's whole column of
-// grad_cost, so no two threads touch one element.
+// softmax over the k costs then weights their disparity indices. The backward thread of a pixel writes
+// that pixel's whole column of grad_cost, so no two threads touch one element.
 #include <torch/library.h>
 
 #include <limits>

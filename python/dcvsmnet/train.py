@@ -500,6 +500,8 @@ class Trainer:
             if earlier:
                 raise ValueError(f"{self.output} holds a run already ({', '.join(earlier)}): pass --resume to "
                                  "continue it or choose another --output-dir")
+        if self.process.world_size > 1:
+            torch.distributed.barrier()  # every process has looked before rank 0 starts the log
         self._rewrite_log()
         steps = self.steps_per_epoch()
         clock, samples = time.perf_counter(), 0
