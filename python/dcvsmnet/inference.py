@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import torch
 import torch.nn.functional as F
@@ -31,13 +33,13 @@ def _as_batch(name: str, image) -> tuple[torch.Tensor, bool]:
             raise ValueError(f"{name}: a floating image must be [3, H, W] or [B, 3, H, W], got {tuple(t.shape)}")
         batched = t.dim() == 4
         t = t.reshape(-1, *t.shape[-3:]).contiguous().float()
-        low, high = t.aminmax()
-        if not (torch.isfinite(low) and torch.isfinite(high)):
+        low, high = torch.stack(t.aminmax()).tolist()  # one read back from the device
+        if not (math.isfinite(low) and math.isfinite(high)):
             raise ValueError(f"{name} holds NaN or infinite values")
         # A little outside [0, 1] is resampling overshoot; 0..255 values would be a wrong scale.
         if not (low >= -FLOAT_RANGE_SLACK and high <= 1 + FLOAT_RANGE_SLACK):
-            raise ValueError(f"{name}: a floating image must hold values in [0, 1], got {low.item():g} to "
-                             f"{high.item():g} (divide 0..255 images by 255, or pass them as uint8)")
+            raise ValueError(f"{name}: a floating image must hold values in [0, 1], got {low:g} to "
+                             f"{high:g} (divide 0..255 images by 255, or pass them as uint8)")
     else:
         raise ValueError(f"{name} must be uint8 (0..255) or floating (0..1), got {t.dtype}")
     return t, batched
