@@ -5,17 +5,13 @@
 
 #include <cstdint>
 
-#if defined(__CUDACC__)
-#define DCVSM_TOPK_INLINE __host__ __device__ __forceinline__
-#else
-#define DCVSM_TOPK_INLINE inline
-#endif
+#include "host_device.h"
 
 namespace dcvsm_ext {
 
 // Whether cost a at disparity ai ranks before cost b at disparity bi. Branch-free (it vectorises).
 template <typename T>
-DCVSM_TOPK_INLINE bool ranks_before(T a, int64_t ai, T b, int64_t bi) {
+DCVSM_HOST_DEVICE bool ranks_before(T a, int64_t ai, T b, int64_t bi) {
   const bool a_nan = a != a, b_nan = b != b;
   return a > b || (a == b && ai < bi) || (a_nan && (!b_nan || ai < bi));
 }

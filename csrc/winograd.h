@@ -19,12 +19,7 @@
 #include <cstdint>
 
 #include "checks.h"
-
-#if defined(__CUDACC__)
-#define DCVSM_HOST_DEVICE __host__ __device__ __forceinline__
-#else
-#define DCVSM_HOST_DEVICE inline
-#endif
+#include "host_device.h"
 
 namespace dcvsm_ext {
 namespace winograd {
