@@ -96,8 +96,8 @@ __global__ void topk_forward_kernel(const scalar_t* __restrict__ cost, scalar_t*
     disparity[i] = static_cast<scalar_t>(soft_regression<scalar_t, acc_t>(
         k, K, [&](int j) { return best[j]; }, [&](int j) { return int64_t(best_index[j]); }, idx, prob, plane));
   } else {
-    acc_t previous = kInf;
-    int previous_index = -1;
+    acc_t previous = 0;  // the cost and index pass j - 1 chose; pass 0 considers every cost
+    int previous_index = 0;
     for (int j = 0; j < k; ++j) {
       acc_t top = -kInf;
       int top_index = 0;
