@@ -174,6 +174,8 @@ def user_errors(tmp_path):
          + FAST, "gives 2964x1988 but"),
         (["infer", str(good), str(right), "-o", out, "--calib", str(calib(tmp_path, "inf", ndisp="inf"))],
          "ndisp=inf is not a whole number"),
+        (["infer", str(good), str(right), "-o", str(tmp_path / "o.png"), "--max-disp", "288"],
+         "holds disparities up to 255.996 px"),
     ]
 
 

@@ -324,3 +324,15 @@ def test_size_mismatches_and_corrupt_files(tmp_path):
         load_sample(first)
     with pytest.raises(TypeError, match="sample must be a StereoSample"):
         load_sample(str(first.left))
+
+
+def test_macos_dot_files_are_not_samples(tmp_path):
+    # Archives made on macOS put an AppleDouble "._<name>" beside every file; they were listed as samples.
+    write_kitti(tmp_path / "kitti", 2015)
+    write_sceneflow(tmp_path / "sf")
+    for path in list(tmp_path.rglob("*.p[nf][gm]")):
+        (path.parent / f"._{path.name}").write_bytes(b"\x00\x05\x16\x07\x00\x02\x00\x00Mac OS X")
+    assert [s.name for s in list_samples("kitti2015", tmp_path / "kitti")] == NAMES["kitti2015"]
+    samples = list_samples("sceneflow", tmp_path / "sf", "test")
+    assert [s.name for s in samples] == NAMES["sceneflow"]
+    assert load_sample(samples[0])["left"].shape == (H, W, 3)

@@ -55,6 +55,16 @@ def test_geometry_rejects_bad_numbers(kwargs, match):
         StereoGeometry(**kwargs)
 
 
+def test_geometry_takes_numpy_scalars():
+    # A focal length read from a float32 camera matrix was refused as "not a positive number".
+    matrix = np.array([[700.0, 0, 320], [0, 700.0, 240], [0, 0, 1]], dtype=np.float32)
+    geometry = StereoGeometry(focal=matrix[0, 0], baseline=np.float32(0.5), doffs=np.int64(2))
+    assert geometry == StereoGeometry(700.0, 0.5, 2.0) and type(geometry.focal) is float
+    assert disparity_to_depth(torch.tensor([8.0]), geometry).item() == pytest.approx(35.0)
+    with pytest.raises(ValueError, match="baseline must be a positive number"):
+        StereoGeometry(700.0, np.bool_(True))
+
+
 def test_depth_rejects_bad_input():
     geometry = StereoGeometry(1.0, 1.0)
     with pytest.raises(ValueError, match="floating array"):

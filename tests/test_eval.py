@@ -29,7 +29,7 @@ import torch
 
 from dcvsmnet import cli
 from dcvsmnet.cli import main
-from dcvsmnet.evaluate import PROTOCOLS, evaluate, output_paths
+from dcvsmnet.evaluate import PROTOCOLS, Evaluation, evaluate, output_paths, write_outputs
 from test_datasets import EVAL_SPLIT, NAMES, WRITERS, H, W, stub_predictor, write_kitti
 
 # Per image: {metric: value}; rates in %, EPE in px.
@@ -285,3 +285,19 @@ def test_bench_user_errors(argv, message, capsys):
     code, _, err = run(["bench", "--max-disp", "32"] + argv, capsys)
     lines = err.strip().splitlines()
     assert code == 2 and len(lines) == 1 and lines[0].startswith(f"dcvsm: error: {message}"), err
+
+
+def test_a_summary_json_cannot_hold_replaces_neither_file(tmp_path):
+    designs = write_kitti(tmp_path / "data", 2015)
+    evaluate(stub_predictor(designs), "kitti2015", tmp_path / "data", output_dir=tmp_path / "out")
+    paths = output_paths(tmp_path / "out", "kitti2015", "train")
+    before = [p.read_bytes() for p in paths]
+    # A non-text description failed in json.dumps after all images were scored and the CSV replaced.
+    predictor = stub_predictor(designs)
+    with pytest.raises(ValueError, match="description must be a str or None, got PosixPath"):
+        evaluate(predictor, "kitti2015", tmp_path / "data", output_dir=tmp_path / "out", description=tmp_path)
+    assert predictor.calls == []
+    with pytest.raises(TypeError, match="not JSON serializable"):
+        write_outputs(Evaluation({"description": object()}, [{"name": "x", "EPE": 1.0}]), *paths)
+    assert [p.read_bytes() for p in paths] == before
+    assert sorted(p.name for p in (tmp_path / "out").iterdir()) == sorted(p.name for p in paths)

@@ -82,3 +82,71 @@ def test_failed_write_keeps_the_old_file_and_leaves_no_temporary(tmp_path):
             raise RuntimeError("interrupted")
     assert np.array_equal(io.read_npy(target), np.ones(3))
     assert [p.name for p in tmp_path.iterdir()] == ["out.npy"]
+
+
+def test_kitti_png_invalid_values_and_range(tmp_path):
+    # The devkit's convention: 0 = invalid; inf (Middlebury's "no ground truth") is no disparity of 256 px.
+    disparity = np.array([[np.inf, -np.inf, np.nan, -3.0, 0.0, 1e-4, 5.0, 255.99]], dtype=np.float32)
+    io.write_kitti_disparity(tmp_path / "d.png", disparity)
+    back = io.read_kitti_disparity(tmp_path / "d.png")
+    assert np.array_equal(back[0, :5], np.zeros(5)) and back[0, 5] == 1 / 256  # a positive one stays valid
+    np.testing.assert_allclose(back[0, 6:], disparity[0, 6:], atol=1 / 512)
+    with pytest.raises(ValueError, match="disparity 300 px is over the 255.996 px .* .pfm or .npy"):
+        io.write_kitti_disparity(tmp_path / "d.png", np.full((2, 2), 300.0))
+    assert np.array_equal(io.read_kitti_disparity(tmp_path / "d.png"), back)  # the old file is kept
+    assert [p.name for p in tmp_path.iterdir()] == ["d.png"]
+
+
+def test_read_disparity_refuses_what_is_not_one_map(tmp_path):
+    np.save(tmp_path / "batch.npy", np.ones((1, 3, 4), np.float32))  # a [1, H, W] network output
+    np.save(tmp_path / "text.npy", np.array(["a", "b"]))
+    np.savez(tmp_path / "archive.npz", d=np.ones((3, 4)))
+    (tmp_path / "archive.npz").rename(tmp_path / "archive.npy")
+    for name, message in [("batch.npy", "a disparity map is a real-valued \\[H, W\\] array, got float32 with shape "
+                                        "\\(1, 3, 4\\)"),
+                          ("text.npy", "a disparity map is a real-valued \\[H, W\\] array, got <U1"),
+                          ("archive.npy", "an .npz archive, not a .npy array")]:
+        with pytest.raises(io.UnreadableFileError, match=f"{name}: {message}"):
+            io.read_disparity(tmp_path / name)
+    colour = np.random.default_rng(0).normal(size=(3, 4, 3)).astype(np.float32)
+    io.write_pfm(tmp_path / "c.pfm", colour)
+    assert np.array_equal(io.read_disparity(tmp_path / "c.pfm"), colour[:, :, 0])  # a PF file: its first channel
+
+
+@pytest.mark.parametrize("image", [np.full((2, 2), 0.5), np.zeros((0, 3), np.uint8), np.zeros((2, 2, 2), np.uint8),
+                                   np.zeros((2, 2), np.int32)], ids=["float", "empty", "two-channels", "int32"])
+def test_write_png_refuses_what_a_png_cannot_hold(tmp_path, image):
+    # OpenCV saturated floats and ints to 8 bits without a word, or failed with an assertion.
+    with pytest.raises(ValueError, match="write_png takes a non-empty uint8 or uint16"):
+        io.write_png(tmp_path / "x.png", image)
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_pfm_writer_refuses_empty_and_non_numeric(tmp_path):
+    with pytest.raises(ValueError, match="write_pfm takes a non-empty array"):
+        io.write_pfm(tmp_path / "x.pfm", np.zeros((0, 4)))  # its header would say height 0: unreadable
+    with pytest.raises(ValueError, match="write_pfm takes an array of real numbers, got dtype <U3"):
+        io.write_pfm(tmp_path / "x.pfm", np.array([["abc"]]))
+    with pytest.raises(ValueError, match="write_kitti_disparity takes an array of real numbers"):
+        io.write_kitti_disparity(tmp_path / "x.png", np.ones((2, 2), np.complex64))
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_pfm_windows_line_ends_and_non_finite_scale(tmp_path):
+    rows = np.array([[1.0, 2.0], [3.0, 4.0]], dtype=np.float32)
+    body = rows[::-1].astype("<f4").tobytes()
+    (tmp_path / "crlf.pfm").write_bytes(b"Pf\r\n2 2\r\n-1.0\r\n" + body)
+    assert np.array_equal(io.read_pfm(tmp_path / "crlf.pfm"), rows)  # was shifted by one byte: garbage
+    for scale in (b"nan", b"inf", b"-inf"):
+        (tmp_path / "s.pfm").write_bytes(b"Pf\n2 2\n" + scale + b"\n" + body)
+        with pytest.raises(io.UnreadableFileError, match="scale"):
+            io.read_pfm(tmp_path / "s.pfm")
+
+
+def test_folders_in_place_of_files_are_named(tmp_path):
+    (tmp_path / "d.pfm").mkdir()
+    with pytest.raises(io.UnreadableFileError, match="d.pfm: is a folder, not a file"):
+        io.read_disparity(tmp_path / "d.pfm")
+    with pytest.raises(IsADirectoryError, match="d.pfm: is a folder, not a file to write"):
+        io.write_disparity(tmp_path / "d.pfm", np.ones((2, 2)))
+    assert [p.name for p in tmp_path.iterdir()] == ["d.pfm"]

@@ -8,6 +8,7 @@ calib.txt field; 0 for most rigs, whose rectification aligns them).
 from __future__ import annotations
 
 import math
+import numbers
 import re
 from dataclasses import dataclass
 
@@ -24,12 +25,15 @@ class StereoGeometry:
     doffs: float = 0.0
 
     def __post_init__(self) -> None:
-        for name in ("focal", "baseline"):
+        for name in ("focal", "baseline", "doffs"):
             value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value <= 0:
+            # numbers.Real: numpy scalars too (a focal read from a float32 matrix); bools are no numbers here
+            number = isinstance(value, numbers.Real) and not isinstance(value, (bool, np.bool_))
+            if name == "doffs" and not (number and math.isfinite(value)):
+                raise ValueError(f"doffs must be a finite number, got {value!r}")
+            if name != "doffs" and not (number and math.isfinite(value) and value > 0):
                 raise ValueError(f"{name} must be a positive number, got {value!r}")
-        if isinstance(self.doffs, bool) or not isinstance(self.doffs, (int, float)) or not math.isfinite(self.doffs):
-            raise ValueError(f"doffs must be a finite number, got {self.doffs!r}")
+            object.__setattr__(self, name, float(value))  # plain floats in the arithmetic and the repr
 
     @classmethod
     def from_calib(cls, path) -> "StereoGeometry":

@@ -175,6 +175,8 @@ def evaluate(predictor, dataset: str, root=None, split: str | None = None, *,
         max_disp = model_max_disp or 192
     if isinstance(max_disp, bool) or not isinstance(max_disp, int) or max_disp <= 0:
         raise ValueError(f"max_disp must be a positive int, got {max_disp!r}")
+    if description is not None and not isinstance(description, str):  # it goes into the JSON
+        raise ValueError(f"description must be a str or None, got {type(description).__name__}")
     if limit is not None and (isinstance(limit, bool) or not isinstance(limit, int) or limit < 1):
         raise ValueError(f"limit must be a positive int or None, got {limit!r}")
     if samples is None:
@@ -284,7 +286,9 @@ def _json_ready(value):
 
 
 def write_outputs(result: Evaluation, csv_path, json_path) -> None:
-    """The per-image rows as CSV (empty cells for unknown values) and the summary as JSON, each atomic."""
+    """The per-image rows as CSV (empty cells for unknown values) and the summary as JSON, each atomic.
+    Both are formed before either is written, so a summary that JSON cannot hold replaces neither file."""
+    summary = json.dumps(_json_ready(result.summary), indent=2, allow_nan=False) + "\n"
     text = _stdio.StringIO()
     columns = list(result.rows[0]) if result.rows else ["name"]
     writer = csv.DictWriter(text, fieldnames=columns, lineterminator="\n")
@@ -295,4 +299,4 @@ def write_outputs(result: Evaluation, csv_path, json_path) -> None:
     with io.atomic_output(csv_path) as f:
         f.write(text.getvalue().encode())
     with io.atomic_output(json_path) as f:
-        f.write((json.dumps(_json_ready(result.summary), indent=2) + "\n").encode())
+        f.write(summary.encode())

@@ -11,6 +11,7 @@ half-written output behind.
 from __future__ import annotations
 
 import contextlib
+import math
 import os
 import pathlib
 import re
@@ -27,6 +28,8 @@ def atomic_output(path, mode: str = "wb"):
     """Yields a file object on a temporary file beside `path`; renames it onto `path` on success and
     removes it on failure."""
     path = pathlib.Path(path)
+    if path.is_dir():  # else os.replace fails at the end, naming the temporary file
+        raise IsADirectoryError(f"{path}: is a folder, not a file to write")
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
@@ -56,8 +59,20 @@ def _umask() -> int:
     return mask
 
 
+def _real_array(array, function: str) -> np.ndarray:
+    """array as a numpy array of numbers (bool, int or float), or ValueError naming `function`."""
+    array = np.asarray(array)
+    if not (np.issubdtype(array.dtype, np.number) or array.dtype == bool) or np.iscomplexobj(array):
+        raise ValueError(f"{function} takes an array of real numbers, got dtype {array.dtype}")
+    if array.size == 0:
+        raise ValueError(f"{function} takes a non-empty array, got shape {array.shape}")
+    return array
+
+
 def _read_bytes(path) -> bytes:
     path = pathlib.Path(path)
+    if path.is_dir():
+        raise UnreadableFileError(f"{path}: is a folder, not a file")
     if not path.is_file():
         raise UnreadableFileError(f"{path}: no such file")
     try:
@@ -90,7 +105,7 @@ def read_image(path) -> np.ndarray:
     return np.ascontiguousarray(image[:, :, ::-1])  # OpenCV decodes to BGR
 
 
-_PFM_HEADER = re.compile(rb"^(PF|Pf)\s+(\d+)\s+(\d+)\s+(\S+)\s")
+_PFM_HEADER = re.compile(rb"^(PF|Pf)\s+(\d+)\s+(\d+)\s+(\S+)(\s)")
 
 
 def read_pfm(path) -> np.ndarray:
@@ -104,11 +119,13 @@ def read_pfm(path) -> np.ndarray:
         scale = float(match.group(4))
     except ValueError:
         raise UnreadableFileError(f"{path}: PFM scale {match.group(4)!r} is not a number") from None
-    if scale == 0 or width < 1 or height < 1:
+    if scale == 0 or not math.isfinite(scale) or width < 1 or height < 1:
         raise UnreadableFileError(f"{path}: PFM header gives {width}x{height}, scale {scale}")
     channels = 3 if kind == b"PF" else 1
     count = width * height * channels
     body = data[match.end():]
+    if match.group(5) == b"\r" and body[:1] == b"\n" and len(body) > 4 * count:
+        body = body[1:]  # a header with Windows line ends: "\r\n" ends it, not "\r" alone
     if len(body) < 4 * count:
         raise UnreadableFileError(f"{path}: PFM truncated: {len(body)} bytes of data, expected {4 * count}")
     values = np.frombuffer(body, "<f4" if scale < 0 else ">f4", count)
@@ -118,7 +135,7 @@ def read_pfm(path) -> np.ndarray:
 
 def write_pfm(path, array: np.ndarray) -> None:
     """array: float [H, W] or [H, W, 3]; written little endian, bottom row first."""
-    array = np.asarray(array, dtype=np.float32)
+    array = _real_array(array, "write_pfm").astype(np.float32)
     if array.ndim not in (2, 3) or (array.ndim == 3 and array.shape[2] != 3):
         raise ValueError(f"write_pfm takes [H, W] or [H, W, 3], got shape {array.shape}")
     kind = "PF" if array.ndim == 3 else "Pf"
@@ -138,17 +155,30 @@ def read_kitti_disparity(path) -> np.ndarray:
 
 
 def write_kitti_disparity(path, disparity: np.ndarray) -> None:
-    """float [H, W] disparity -> 16-bit PNG of disparity x 256 (clipped to the format's range)."""
-    disparity = np.asarray(disparity, dtype=np.float64)
+    """float [H, W] disparity -> 16-bit PNG of disparity x 256, as the KITTI devkit writes it: NaN, inf
+    and disparities <= 0 are 0 (invalid); a positive one stays valid (at least 1/256). ValueError for a
+    disparity over the format's 65535/256 px (write .pfm or .npy) rather than a clipped wrong value."""
+    disparity = _real_array(disparity, "write_kitti_disparity").astype(np.float64)
     if disparity.ndim != 2:
         raise ValueError(f"write_kitti_disparity takes [H, W], got shape {disparity.shape}")
-    write_png(path, np.clip(np.round(np.nan_to_num(disparity, nan=0.0) * 256.0), 0, 65535).astype(np.uint16))
+    valid = np.isfinite(disparity) & (disparity > 0)
+    scaled = np.where(valid, np.maximum(np.round(np.where(valid, disparity, 0.0) * 256.0), 1.0), 0.0)
+    if scaled.max() > 65535:
+        raise ValueError(f"{path}: disparity {disparity[valid].max():.6g} px is over the {65535 / 256:.3f} px "
+                         "a KITTI 16-bit PNG holds; write a .pfm or .npy file")
+    write_png(path, scaled.astype(np.uint16))
 
 
 def write_png(path, image: np.ndarray) -> None:
-    """uint8 or uint16 [H, W] or [H, W, 3] (OpenCV's BGR order) -> a PNG file, written atomically."""
+    """uint8 or uint16 [H, W], [H, W, 3] (OpenCV's BGR order) or [H, W, 4] -> a PNG file, written atomically."""
     import cv2
 
+    image = np.asarray(image)
+    if (image.dtype not in (np.uint8, np.uint16) or image.size == 0
+            or not (image.ndim == 2 or (image.ndim == 3 and image.shape[2] in (1, 3, 4)))):
+        # OpenCV would saturate other dtypes to 8 bits without a word, or fail with an assertion
+        raise ValueError(f"{path}: write_png takes a non-empty uint8 or uint16 [H, W], [H, W, 3] or "
+                         f"[H, W, 4] array, got {image.dtype} with shape {image.shape}")
     ok, png = cv2.imencode(".png", np.ascontiguousarray(image))
     if not ok:
         raise ValueError(f"{path}: PNG encoding failed")
@@ -159,9 +189,13 @@ def write_png(path, image: np.ndarray) -> None:
 def read_npy(path) -> np.ndarray:
     _read_bytes(path)  # the same errors as the other readers for a missing or unreadable file
     try:
-        return np.load(path, allow_pickle=False)
+        array = np.load(path, allow_pickle=False)
     except (ValueError, OSError, EOFError) as error:
         raise UnreadableFileError(f"{path}: not a readable .npy file ({error})") from None
+    if not isinstance(array, np.ndarray):  # np.load opens an .npz archive whatever the name
+        array.close()
+        raise UnreadableFileError(f"{path}: an .npz archive, not a .npy array")
+    return array
 
 
 def write_npy(path, array: np.ndarray) -> None:
@@ -174,13 +208,18 @@ DISPARITY_WRITERS = {".pfm": write_pfm, ".png": write_kitti_disparity, ".npy": w
 
 
 def read_disparity(path) -> np.ndarray:
-    """By extension: .pfm, .png (KITTI 16-bit) or .npy -> float32 [H, W]."""
+    """By extension: .pfm (a three-channel one gives its first channel), .png (KITTI 16-bit) or .npy
+    -> float32 [H, W]."""
     suffix = pathlib.Path(path).suffix.lower()
     if suffix not in DISPARITY_READERS:
         raise UnreadableFileError(f"{path}: unknown disparity format {suffix!r} (known: .pfm, .png, .npy)")
     disparity = DISPARITY_READERS[suffix](path)
-    if disparity.ndim == 3:
+    if suffix == ".pfm" and disparity.ndim == 3:
         disparity = disparity[:, :, 0]
+    if disparity.ndim != 2 or not (np.issubdtype(disparity.dtype, np.integer)
+                                   or np.issubdtype(disparity.dtype, np.floating)):
+        raise UnreadableFileError(f"{path}: a disparity map is a real-valued [H, W] array, got "
+                                  f"{disparity.dtype} with shape {disparity.shape}")
     return disparity.astype(np.float32)
 
 
