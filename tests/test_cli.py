@@ -53,6 +53,7 @@ def test_help(argv, capsys):
                 "multiples of 32"]),
     ("train", ["--dataset", "--root", "--output-dir", "--epochs", "--lr", "--milestones", "--batch-size", "--crop",
                "--bf16", "--channels-last", "--compile", "--clip-grad", "--checkpoint-every", "--resume", "--init",
+               "--holdout-every",
                "torchrun"]),
 ])
 def test_subcommand_help(command, options, capsys):

@@ -14,6 +14,7 @@ import pytest
 import torch
 
 from dcvsmnet import io
+from dcvsmnet.losses import disparity_loss
 from dcvsmnet.train import (LOG_FILE, STATE_FILE, TrainConfig, Trainer, _one_ahead, color_jitter, occlusion_patch,
                             scene_numbers, train)
 
@@ -219,6 +220,81 @@ def test_two_process_gloo_ddp_keeps_replicas_identical(tmp_path):
     assert finished["step"] == 2  # 4 scenes, a batch of 2 split over 2 processes
     assert finished["replica_max_abs_diff"] == 0.0
     assert len([r for r in log if "loss" in r]) == 2  # rank 0 alone logs
+    # The logged loss is the whole batch's: the mean of the two processes' (scene 0 on rank 0, scene 1 on
+    # rank 1), each the loss of a batch of one from the same initial weights.
+    single = Trainer(TrainConfig("procedural", str(tmp_path / "single"), epoch_size=4, **{**TINY, "batch_size": 1}))
+    with torch.no_grad():
+        scenes = [disparity_loss(*single.net(b["left"], b["right"]), b["disparity"], max_disp=32).item()
+                  for b, _ in zip(single.batches(), range(2))]
+    assert abs(scenes[0] - scenes[1]) > 1e-3 * scenes[0]  # else rank 0's share alone would pass too
+    assert log[0]["loss"] == pytest.approx(np.mean(scenes), rel=1e-4), (log[0], scenes)
+
+
+def test_a_step_with_a_nan_leaves_the_weights_alone_and_is_logged(tmp_path, monkeypatch):
+    """A NaN in the data makes the loss NaN: the update is left out (else every weight would turn NaN
+    and the run go on silently), the next step trains, and the log counts the step left out."""
+    trainer = Trainer(TrainConfig("procedural", str(tmp_path / "unit"), clip_grad=1.0, **TINY))
+    batch = next(trainer.batches())
+    before = [p.detach().clone() for p in trainer.model.parameters()]
+    bad = {**batch, "left": batch["left"].clone()}
+    bad["left"][0, 0, 0, 0] = float("nan")
+    assert np.isnan(trainer.train_step(bad))
+    assert all(torch.equal(a, b) for a, b in zip(before, trainer.model.parameters()))
+    assert np.isfinite(trainer.train_step(batch))
+    assert not all(torch.equal(a, b) for a, b in zip(before, trainer.model.parameters()))
+
+    original_step = Trainer.train_step
+    monkeypatch.setattr(Trainer, "train_step",
+                        lambda self, b: float("nan") if self.step == 1 else original_step(self, b))
+    train(TrainConfig("procedural", str(tmp_path / "run"), epoch_size=6, epochs=1,
+                      **{**TINY, "log_every": 3}))
+    record = next(r for r in read_log(tmp_path / "run") if "loss" in r)
+    assert record["step"] == 3 and record["skipped_steps"] == 1 and np.isfinite(record["loss"])
+
+
+def test_a_resumed_run_needs_no_init_file(tmp_path):
+    """--resume takes the weights from the run's state: the --init file it started from may be gone."""
+    from dcvsmnet import DCVSMNet, save_checkpoint
+
+    save_checkpoint(DCVSMNet(max_disp=32), tmp_path / "init.pt")
+    config = dict(init=str(tmp_path / "init.pt"), epoch_size=4, checkpoint_every=1, **TINY)
+    train(TrainConfig("procedural", str(tmp_path / "run"), max_steps=1, **config))
+    (tmp_path / "init.pt").unlink()
+    assert train(TrainConfig("procedural", str(tmp_path / "run"), resume=True, max_steps=2, **config))["step"] == 2
+    with pytest.raises(FileNotFoundError):  # a new run still needs it
+        train(TrainConfig("procedural", str(tmp_path / "new"), max_steps=1, **config))
+
+
+def test_an_image_smaller_than_the_crop_names_its_file_from_a_worker(tmp_path, capsys):
+    """The crop is checked against the first training image up front; a later, smaller one fails in a
+    DataLoader worker, and the command's one line gives the worker's message with the file."""
+    from dcvsmnet.cli import main
+
+    write_sceneflow(tmp_path / "sf")
+    small = tmp_path / "sf" / "frames_finalpass" / "TRAIN" / "A" / "0002"
+    write_sceneflow(tmp_path / "small", height=48, width=160)
+    for view in ("left", "right"):
+        (small / view / "0006.png").write_bytes(
+            (tmp_path / "small" / "frames_finalpass" / "TRAIN" / "A" / "0000" / view / "0006.png").read_bytes())
+    (tmp_path / "sf" / "disparity" / "TRAIN" / "A" / "0002" / "left" / "0006.pfm").write_bytes(
+        (tmp_path / "small" / "disparity" / "TRAIN" / "A" / "0000" / "left" / "0006.pfm").read_bytes())
+    code = main(["train", "--dataset", "sceneflow", "--root", str(tmp_path / "sf"), "--output-dir",
+                 str(tmp_path / "run"), "--max-disp", "32", "--batch-size", "1", "--crop", "64x128",
+                 "--epochs", "1", "--workers", "1", "--device", "cpu"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and "larger than a 48x160 training image" in err[-1] and "0002" in err[-1], err
+
+
+def test_the_command_passes_holdout_every(tmp_path, monkeypatch):
+    from dcvsmnet.cli import main
+
+    seen = []
+    # the module, which the package's `train` function shadows as an attribute
+    monkeypatch.setattr(sys.modules["dcvsmnet.train"], "train", lambda config: seen.append(config) or {"step": 0, "epoch": 0})
+    for extra, expected in (([], 10), (["--holdout-every", "0"], 0)):
+        assert main(["train", "--dataset", "kitti", "--root", str(tmp_path), "--output-dir", str(tmp_path / "r")]
+                    + extra) == 0
+        assert seen[-1].holdout_every == expected
 
 
 def test_bf16_mixed_precision_steps_train(tmp_path):

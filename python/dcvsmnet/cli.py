@@ -460,8 +460,8 @@ def train_command(args) -> int:
         dataset=args.dataset, output_dir=args.output_dir, roots=tuple(args.root or ()),
         cost_volumes=cost_volumes(args), max_disp=args.max_disp,
         epochs=args.epochs, lr=args.lr, milestones=args.milestones, lr_gamma=args.lr_gamma,
-        batch_size=args.batch_size, crop=args.crop, epoch_size=args.epoch_size, val_size=args.val_size,
-        val_crop=args.val_crop, val_every=args.val_every, checkpoint_every=args.checkpoint_every,
+        batch_size=args.batch_size, crop=args.crop, epoch_size=args.epoch_size, holdout_every=args.holdout_every,
+        val_size=args.val_size, val_crop=args.val_crop, val_every=args.val_every, checkpoint_every=args.checkpoint_every,
         log_every=args.log_every, max_steps=args.max_steps, max_minutes=args.max_minutes, bf16=args.bf16,
         channels_last=args.channels_last, compile=args.compile,
         clip_grad=args.clip_grad, workers=args.workers, seed=args.seed, device=args.device, init=args.init,
@@ -489,9 +489,11 @@ def add_train_parser(sub) -> None:
     p.add_argument("--lr", type=float, help="initial learning rate (default 1e-3)")
     p.add_argument("--milestones", type=_ints, help="epochs at which the learning rate drops, e.g. 20,32,40")
     p.add_argument("--lr-gamma", type=float, help="the factor of each drop (default 0.5; KITTI 0.1)")
-    p.add_argument("--batch-size", type=int, default=8, help="per process")
+    p.add_argument("--batch-size", type=int, default=8, help="in all (split over the torchrun processes)")
     p.add_argument("--crop", type=_size, default=(256, 512), help="training crop HEIGHTxWIDTH")
     p.add_argument("--epoch-size", type=int, default=4000, help="procedural: scenes per epoch")
+    p.add_argument("--holdout-every", type=int, default=10,
+                   help="kitti: every Nth image is held out for validation; 0 trains on all (the paper's setting)")
     p.add_argument("--val-size", type=int, default=32, help="procedural: held-out scenes")
     p.add_argument("--val-crop", type=_size, help="procedural: size of the held-out scenes (default --crop)")
     p.add_argument("--val-every", type=int, default=1, help="validate every N epochs")
@@ -603,7 +605,10 @@ def main(argv: list[str] | None = None) -> int:
     try:
         return args.run(args)
     except (ValueError, ImportError, OSError) as error:  # OSError: a missing file, a full disk, no permission
-        message = str(error).splitlines()[0] if str(error) else type(error).__name__
+        lines = str(error).splitlines() or [type(error).__name__]
+        # A DataLoader worker's error arrives as "Caught ValueError in DataLoader worker ..." with the
+        # worker's traceback: its last line is the message.
+        message = lines[-1] if lines[0].startswith("Caught ") and "DataLoader worker" in lines[0] else lines[0]
         print(f"dcvsm: error: {message}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

@@ -227,11 +227,15 @@ class FileTrainingSet(torch.utils.data.Dataset):
 
     def __getitem__(self, key):
         epoch, index = key
-        data = load_sample(self.samples[index])
+        sample = self.samples[index]
+        data = load_sample(sample)
         left, right = (torch.from_numpy(data[k]).permute(2, 0, 1).float() / 255 for k in ("left", "right"))
         disparity = torch.from_numpy(data["disparity"])
         generator = _sample_generator(self.seed, epoch, index)
-        left, right, disparity = augment(left, right, disparity, self.crop, generator, self.patch_probability)
+        try:
+            left, right, disparity = augment(left, right, disparity, self.crop, generator, self.patch_probability)
+        except ValueError as error:  # a smaller image than the first, which the trainer checked
+            raise ValueError(f"{error}: {sample.left}") from None
         return {"left": left, "right": right, "disparity": disparity}
 
 
@@ -276,7 +280,9 @@ class Trainer:
         self.batch = config.batch_size // world  # this process's share of the batch
         self.output = pathlib.Path(config.output_dir)
         torch.manual_seed(config.seed)  # the same initial weights on every replica
-        if config.init:
+        # A resumed run's weights come from its state: the --init file need not be there any more.
+        resuming = config.resume and (self.output / STATE_FILE).is_file()
+        if config.init and not resuming:
             model = load_checkpoint(config.init, variant=DCVSMNetConfig(tuple(config.cost_volumes)),
                                     ops=config.ops, max_disp=config.max_disp)
         else:
@@ -371,10 +377,21 @@ class Trainer:
         loss = disparity_loss(full.float(), quarter.float(), batch["disparity"], max_disp=c.max_disp)
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
+        # The loss of the whole batch (each process holds its share's), the same number on every process.
+        reported = loss.detach()
+        if self.process.world_size > 1:
+            dist.all_reduce(reported)  # SUM: gloo has no AVG
+            reported = reported / self.process.world_size
+        finite = bool(torch.isfinite(reported))
         if c.clip_grad is not None:
-            torch.nn.utils.clip_grad_norm_(self.model.parameters(), c.clip_grad)
-        self.optimizer.step()
-        return loss.item()
+            # The gradients are the same on every process after DDP's reduction, and so is their norm.
+            norm = torch.nn.utils.clip_grad_norm_(self.model.parameters(), c.clip_grad)
+            finite = finite and bool(torch.isfinite(norm))
+        if finite:
+            self.optimizer.step()
+        else:  # a NaN or inf (a bad pixel in the data, an overflow) would make every weight NaN for good
+            self.optimizer.zero_grad(set_to_none=True)
+        return float(reported)
 
     # -- validation
     @torch.no_grad()
@@ -519,8 +536,13 @@ class Trainer:
                 if bar:
                     bar(loss)
                 if self.step % c.log_every == 0:
-                    self.log({"loss": float(np.mean(self.pending_losses)), "lr": self.optimizer.param_groups[0]["lr"],
-                              "samples_per_s": samples / (time.perf_counter() - clock)})
+                    finite = [v for v in self.pending_losses if math.isfinite(v)]
+                    record = {"loss": float(np.mean(finite)) if finite else math.nan,
+                              "lr": self.optimizer.param_groups[0]["lr"],
+                              "samples_per_s": samples / (time.perf_counter() - clock)}
+                    if len(finite) < len(self.pending_losses):  # steps whose update was left out
+                        record["skipped_steps"] = len(self.pending_losses) - len(finite)
+                    self.log(record)
                     self.pending_losses, clock, samples = [], time.perf_counter(), 0
                 if self.step % c.checkpoint_every == 0:
                     self.save_state()
