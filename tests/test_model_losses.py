@@ -29,6 +29,56 @@ def test_loss_weights_and_valid_pixels():
     assert loss.item() == pytest.approx(1.0 * (0.125 + 2.5 + 0) / 3, rel=1e-6)
 
 
+def _distributed_share(rank, world, init_file, full, quarter, gt, results):
+    """One process of test_distributed_loss: its share of the batch, the loss and the averaged gradient."""
+    import torch.distributed as dist
+
+    dist.init_process_group("gloo", init_method=f"file://{init_file}", rank=rank, world_size=world)
+    try:
+        share = slice(rank, rank + 1)
+        f, q = full[share].clone().requires_grad_(), quarter[share].clone().requires_grad_()
+        loss = disparity_loss(f, q, gt[share], max_disp=192, distributed=True)
+        loss.backward()
+        reported = loss.detach()
+        dist.all_reduce(reported)  # the mean of the processes' losses, as train.py logs it
+        results[rank] = ((reported / world).item(), torch.cat([f.grad.flatten(), q.grad.flatten()]))
+    finally:
+        dist.destroy_process_group()
+
+
+def test_distributed_loss_is_the_whole_batch_loss(tmp_path):
+    """Two processes, one image each with 3 and 1 valid pixels: the mean of their losses and of their
+    gradients equals the loss and gradient of the whole batch on one process (a mean of the two images'
+    means would weigh the lone pixel 3 times as much)."""
+    import torch.multiprocessing as mp
+
+    gt = torch.zeros(2, 4, 8)
+    gt[0, 0, 1], gt[0, 1, 2], gt[0, 2, 3], gt[1, 3, 5] = 10.0, 20.0, 30.0, 40.0
+    gt[0, 0, 0], gt[1, 0, 4] = 12.0, 50.0  # the quarter ground truth gt[::4, ::4]: one pixel each
+    full = gt + torch.tensor([0.5, 3.0]).view(2, 1, 1)
+    quarter = gt[..., ::4, ::4] - 2.0
+    one_full, one_quarter = full.clone().requires_grad_(), quarter.clone().requires_grad_()
+    whole = disparity_loss(one_full, one_quarter, gt, max_disp=192)
+    whole.backward()
+    context = mp.get_context("spawn")
+    with context.Manager() as manager:
+        results = manager.dict()
+        mp.start_processes(_distributed_share, args=(2, tmp_path / "init", full, quarter, gt, results),
+                           nprocs=2, start_method="spawn")
+        results = dict(results)
+    means = [disparity_loss(full[i:i + 1], quarter[i:i + 1], gt[i:i + 1], max_disp=192).item() for i in (0, 1)]
+    assert abs(np.mean(means) - whole.item()) > 0.1  # the case tells the two weighings apart
+    for rank in (0, 1):
+        loss, grads = results[rank]
+        assert loss == pytest.approx(whole.item(), rel=1e-6)
+        # DDP averages the parameters' gradients over the processes: each share's output gradient,
+        # divided by the process count, must be the whole batch's gradient of those outputs.
+        expected = torch.cat([one_full.grad[rank].flatten(), one_quarter.grad[rank].flatten()])
+        torch.testing.assert_close(grads / 2, expected, rtol=1e-6, atol=1e-7)
+    with pytest.raises(ValueError, match="initialised torch.distributed"):
+        disparity_loss(full, quarter, gt, distributed=True)
+
+
 def test_loss_without_valid_pixels_is_zero_with_a_graph():
     full = torch.ones(1, 4, 4, requires_grad=True)
     quarter = torch.ones(1, 1, 1, requires_grad=True)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import torch
+import torch.distributed as dist
 import torch.nn.functional as F
 
 from .metrics import valid_mask
@@ -17,23 +18,44 @@ def quarter_ground_truth(gt: torch.Tensor) -> torch.Tensor:
     return gt[..., ::4, ::4]
 
 
-def _smooth_l1(est: torch.Tensor, gt: torch.Tensor, max_disp: int) -> torch.Tensor:
-    mask = valid_mask(gt, max_disp)
-    # An all-invalid batch contributes 0 (not NaN) and keeps the graph.
-    return F.smooth_l1_loss(est[mask], gt[mask]) if mask.any() else est.sum() * 0
+def _smooth_l1(est: torch.Tensor, gt: torch.Tensor, mask: torch.Tensor, scale: float | None) -> torch.Tensor:
+    """The mean over mask (scale None), else the sum times scale; 0 with a graph where mask is empty."""
+    if not mask.any():
+        return est.sum() * 0
+    if scale is None:
+        return F.smooth_l1_loss(est[mask], gt[mask])
+    return F.smooth_l1_loss(est[mask], gt[mask], reduction="sum") * scale
 
 
 def disparity_loss(full: torch.Tensor, quarter: torch.Tensor, gt: torch.Tensor,
-                   gt_quarter: torch.Tensor | None = None, max_disp: int = 192) -> torch.Tensor:
+                   gt_quarter: torch.Tensor | None = None, max_disp: int = 192, *,
+                   distributed: bool = False) -> torch.Tensor:
     """1.0 * smooth_l1(full, gt) + 0.3 * smooth_l1(quarter, gt_quarter), each the mean over the
     valid pixels (0 < gt < max_disp) of the batch.
 
     full, gt: Tensor[B, H, W]; quarter, gt_quarter: Tensor[B, H/4, W/4] (gt_quarter defaults to
     `quarter_ground_truth(gt)`), all in full-resolution pixels (the train-mode model outputs).
+    distributed: each process holds a share of the batch (DDP, torch.distributed initialised). The
+    valid pixels are counted over all the shares (one collective), so that the mean over the processes
+    of the losses returned, and of their gradients (which DDP takes), is the whole batch's. Without it
+    each process would weigh its pixels by its own count, which differ where ground truth is sparse
+    (KITTI).
     """
     if gt_quarter is None:
         gt_quarter = quarter_ground_truth(gt)
     for name, est, ref in (("full", full, gt), ("quarter", quarter, gt_quarter)):
         if est.shape != ref.shape:
             raise ValueError(f"{name} {tuple(est.shape)} and its ground truth {tuple(ref.shape)} differ in shape")
-    return FULL_WEIGHT * _smooth_l1(full, gt, max_disp) + QUARTER_WEIGHT * _smooth_l1(quarter, gt_quarter, max_disp)
+    masks = valid_mask(gt, max_disp), valid_mask(gt_quarter, max_disp)
+    scales = None, None
+    if distributed:
+        if not (dist.is_available() and dist.is_initialized()):
+            raise ValueError("distributed=True needs an initialised torch.distributed process group")
+        # This process's share of the mean over all processes' valid pixels, times the process count:
+        # DDP averages the gradients, so theirs is the whole batch's mean, as one process (or the
+        # authors' DataParallel, which gathers the outputs) would compute it.
+        counts = torch.stack([m.sum() for m in masks]).to(torch.float64)
+        dist.all_reduce(counts)
+        scales = tuple(dist.get_world_size() / c if c else 0.0 for c in counts.tolist())
+    return (FULL_WEIGHT * _smooth_l1(full, gt, masks[0], scales[0])
+            + QUARTER_WEIGHT * _smooth_l1(quarter, gt_quarter, masks[1], scales[1]))

@@ -374,10 +374,11 @@ class Trainer:
             left, right = (t.contiguous(memory_format=torch.channels_last) for t in (left, right))
         with torch.autocast(self.process.device.type, dtype=torch.bfloat16, enabled=c.bf16):
             full, quarter = self.net(left, right)
-        loss = disparity_loss(full.float(), quarter.float(), batch["disparity"], max_disp=c.max_disp)
+        loss = disparity_loss(full.float(), quarter.float(), batch["disparity"], max_disp=c.max_disp,
+                              distributed=self.process.world_size > 1)
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
-        # The loss of the whole batch (each process holds its share's), the same number on every process.
+        # The loss of the whole batch (the mean of the processes'), the same number on every process.
         reported = loss.detach()
         if self.process.world_size > 1:
             dist.all_reduce(reported)  # SUM: gloo has no AVG
