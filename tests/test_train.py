@@ -94,6 +94,8 @@ def test_a_killed_run_resumes_to_the_same_losses(tmp_path, monkeypatch):
         train(TrainConfig("procedural", str(killed), **config))
     with pytest.raises(ValueError, match="another run .*seed 0 -> 1"):  # nor continued with other data
         train(TrainConfig("procedural", str(killed), resume=True, **{**config, "seed": 1}))
+    with pytest.raises(ValueError, match="another run .*val_size 2 -> 3"):  # or another validation set
+        train(TrainConfig("procedural", str(killed), resume=True, **{**config, "val_size": 3}))
     train(TrainConfig("procedural", str(killed), resume=True, **config))
 
     expected, got = read_log(whole), read_log(killed)

@@ -65,10 +65,11 @@ SCHEDULES = {
 }
 FILE_DATASETS = ("sceneflow", "kitti")
 MAX_SEED = 2**20  # training and validation seeds of different runs stay apart (see _training_seed)
-# What a resumed run must share with the one it continues (epochs may grow; the rest is free).
+# What a resumed run must share with the one it continues (epochs may grow; the rest is free). The
+# validation set too: the best checkpoint is chosen by comparing its EPE across calls.
 RUN_DEFINING = ("dataset", "roots", "cost_volumes", "max_disp", "lr", "milestones", "lr_gamma", "batch_size",
-                "crop", "epoch_size", "holdout_every", "bf16", "channels_last", "clip_grad", "seed", "ops",
-                "init")
+                "crop", "epoch_size", "holdout_every", "val_size", "val_crop", "bf16", "channels_last", "clip_grad",
+                "seed", "ops", "init")
 
 
 @dataclass(frozen=True)
