@@ -292,7 +292,8 @@ def test_the_command_passes_holdout_every(tmp_path, monkeypatch):
 
     seen = []
     # the module, which the package's `train` function shadows as an attribute
-    monkeypatch.setattr(sys.modules["dcvsmnet.train"], "train", lambda config: seen.append(config) or {"step": 0, "epoch": 0})
+    monkeypatch.setattr(sys.modules["dcvsmnet.train"], "train",
+                        lambda config: seen.append(config) or {"step": 0, "epoch": 0})
     for extra, expected in (([], 10), (["--holdout-every", "0"], 0)):
         assert main(["train", "--dataset", "kitti", "--root", str(tmp_path), "--output-dir", str(tmp_path / "r")]
                     + extra) == 0

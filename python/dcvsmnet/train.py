@@ -389,10 +389,10 @@ class Trainer:
             # The gradients are the same on every process after DDP's reduction, and so is their norm.
             norm = torch.nn.utils.clip_grad_norm_(self.model.parameters(), c.clip_grad)
             finite = finite and bool(torch.isfinite(norm))
-        if finite:
-            self.optimizer.step()
-        else:  # a NaN or inf (a bad pixel in the data, an overflow) would make every weight NaN for good
+        if not finite:  # a NaN or inf (a bad pixel in the data, an overflow) would make every weight NaN for good
             self.optimizer.zero_grad(set_to_none=True)
+            return math.nan  # the log counts the step as skipped
+        self.optimizer.step()
         return float(reported)
 
     # -- validation
