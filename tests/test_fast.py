@@ -432,10 +432,48 @@ def test_predict_with_the_fast_model():
 
 
 def test_the_fast_model_is_inference_only(small_model):
+    """It stays in eval mode: .train() warns, and a parent module's .train() (a frozen teacher in a
+    model being trained) goes through."""
     fast = optimize_for_inference(small_model)
-    with pytest.raises(RuntimeError, match="inference only"):
-        fast.train()
-    assert fast.eval() is fast and not fast.training
+    with pytest.warns(UserWarning, match="inference only"):
+        assert fast.train() is fast
+    assert not fast.training and fast.eval() is fast and not fast.training
+    parent = torch.nn.Sequential(torch.nn.Linear(1, 1), fast)
+    with pytest.warns(UserWarning, match="inference only"):
+        parent.train()
+    assert parent.training and parent[0].training and not fast.training
+
+
+def test_the_fast_output_is_an_ordinary_tensor_and_the_model_saves(small_model, tmp_path):
+    """As DCVSMNet's: the output may be changed in place (not an inference-mode tensor); torch.save and
+    deepcopy of the fast model work, and the copies give the same disparities."""
+    import copy
+
+    fast = optimize_for_inference(small_model)
+    left, right = torch.randn(2, 1, 3, 64, 96, generator=torch.Generator().manual_seed(3))
+    out = fast(left, right)
+    assert not out.is_inference()
+    expected = out.clone()
+    out.clamp_(max=1.0)  # in place
+    torch.save(fast, tmp_path / "fast.pt")
+    for other in (torch.load(tmp_path / "fast.pt", weights_only=False), copy.deepcopy(fast)):
+        torch.testing.assert_close(other(left, right), expected, rtol=0, atol=0)
+
+
+def test_cudnn_autotuning_is_given_back_by_the_last_of_overlapping_calls(monkeypatch):
+    """The flag is the process's; two threads' calls overlap as first-in, first-out: it stays set until
+    the last leaves and then has the value the application gave it."""
+    from dcvsmnet.fast import _cudnn_benchmark
+
+    monkeypatch.setattr(torch.backends.cudnn, "benchmark", False)
+    first, second = _cudnn_benchmark(), _cudnn_benchmark()
+    first.__enter__()
+    second.__enter__()
+    assert torch.backends.cudnn.benchmark
+    first.__exit__(None, None, None)
+    assert torch.backends.cudnn.benchmark  # the second call still runs
+    second.__exit__(None, None, None)
+    assert torch.backends.cudnn.benchmark is False
 
 
 @pytest.mark.parametrize("kwargs, match", [

@@ -38,6 +38,18 @@ def test_the_weights_do_not_depend_on_the_disparity_range():
     assert not full.training and next(full.parameters()).dtype == torch.float32
 
 
+@pytest.mark.parametrize("device, message", [
+    ("gpu", "device must be cpu or cuda"),
+    (torch.device("meta"), "device must be cpu or cuda"),
+    pytest.param("cuda", "device cuda: no CUDA GPU", marks=pytest.mark.skipif(torch.cuda.is_available(),
+                                                                               reason="a GPU is there")),
+])
+def test_a_bad_device_is_named_as_the_argument(device, message):
+    with pytest.raises(ValueError, match=message) as error:
+        dcvsmnet.load_pretrained(device=device)
+    assert "--device" not in str(error.value)  # a library call, not the command line
+
+
 def test_missing_weights_are_reported(monkeypatch, tmp_path):
     monkeypatch.setattr(pretrained, "WEIGHTS", tmp_path / "none.pt")
     assert not dcvsmnet.has_pretrained()

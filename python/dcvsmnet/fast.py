@@ -29,6 +29,7 @@ from __future__ import annotations
 import contextlib
 import copy
 import os
+import threading
 import warnings
 
 import torch
@@ -455,15 +456,29 @@ def _tf32_convolutions() -> bool:
     return torch.backends.cudnn.allow_tf32
 
 
+_benchmark_lock = threading.Lock()
+_benchmark_users = 0  # calls inside _cudnn_benchmark now, in all threads
+_benchmark_before = False  # the flag as it was when the first of them came in
+
+
 @contextlib.contextmanager
 def _cudnn_benchmark():
-    """cuDNN autotuning for the shapes of this call (the choice is cached per shape by cuDNN)."""
-    before = torch.backends.cudnn.benchmark
-    torch.backends.cudnn.benchmark = True
+    """cuDNN autotuning for the shapes of this call (the choice is cached per shape by cuDNN). The flag
+    is the process's: it is set by the first of overlapping calls (other threads') and given back its
+    value by the last, so that it never stays set."""
+    global _benchmark_users, _benchmark_before
+    with _benchmark_lock:
+        if _benchmark_users == 0:
+            _benchmark_before = torch.backends.cudnn.benchmark
+            torch.backends.cudnn.benchmark = True
+        _benchmark_users += 1
     try:
         yield
     finally:
-        torch.backends.cudnn.benchmark = before
+        with _benchmark_lock:
+            _benchmark_users -= 1
+            if _benchmark_users == 0:
+                torch.backends.cudnn.benchmark = _benchmark_before
 
 
 class _Graph:
@@ -474,6 +489,7 @@ class _Graph:
 
     def __init__(self, fn, left: torch.Tensor, right: torch.Tensor) -> None:
         self.device = left.device
+        self.lock = threading.Lock()  # one replay at a time: the buffers are shared by every caller
         with torch.cuda.device(self.device):
             self.left, self.right = left.clone(), right.clone()
             stream = torch.cuda.Stream()
@@ -488,11 +504,14 @@ class _Graph:
                 self.out = fn(self.left, self.right)
 
     def __call__(self, left: torch.Tensor, right: torch.Tensor) -> torch.Tensor:
-        with torch.cuda.device(self.device):
+        with self.lock, torch.cuda.device(self.device):
             self.left.copy_(left)
             self.right.copy_(right)
             self.graph.replay()
             return self.out.clone()
+
+
+_graphs_lock = threading.Lock()
 
 
 class FastDCVSMNet(nn.Module):
@@ -503,7 +522,9 @@ class FastDCVSMNet(nn.Module):
     (float64 when made with dtype=torch.float64).
     `dcvsmnet.predict` and `dcvsmnet.evaluate` work with it. Attributes: `net` (the transformed
     DCVSMNet), `config` (its variant), `dtype` (the convolutions' precision), `cuda_graphs` (may be
-    switched off and on), `max_graphs`.
+    switched off and on), `max_graphs`. It stays in eval mode (`.train()` warns), saves with
+    `torch.save` and copies with `copy.deepcopy` (graphs are captured again), and may be called from
+    several threads (one replay of a captured graph at a time).
     """
 
     def __init__(self, net: DCVSMNet, dtype: torch.dtype, *, cuda_graphs: bool, channels_last: bool,
@@ -513,15 +534,33 @@ class FastDCVSMNet(nn.Module):
         self.dtype = dtype
         self.cuda_graphs = cuda_graphs
         self.max_graphs = max_graphs
-        self._memory_format = torch.channels_last if channels_last else torch.contiguous_format
+        self.channels_last = channels_last
+        self.compiled = compiled
         self._forward_net = torch.compile(net.forward, dynamic=False) if compiled else net.forward
         self._graphs: dict[tuple, _Graph | None] = {}  # None: capture failed, that shape runs eagerly
         super().train(False)
 
+    @property
+    def _memory_format(self) -> torch.memory_format:
+        return torch.channels_last if self.channels_last else torch.contiguous_format
+
+    def __getstate__(self) -> dict:
+        # For torch.save and copy.deepcopy: CUDA graphs and compiled code are made again when needed.
+        state = dict(self.__dict__)
+        state["_graphs"] = {}
+        del state["_forward_net"]
+        return state
+
+    def __setstate__(self, state: dict) -> None:
+        super().__setstate__(state)
+        self._forward_net = torch.compile(self.net.forward, dynamic=False) if self.compiled else self.net.forward
+
     def train(self, mode: bool = True) -> "FastDCVSMNet":
+        """Stays in eval mode: a parent module's .train() (a frozen teacher inside a model being
+        trained) must not fail; a direct .train() warns."""
         if mode:
-            raise RuntimeError("a FastDCVSMNet is for inference only (its BatchNorm is folded away); "
-                               "train the original DCVSMNet")
+            warnings.warn("a FastDCVSMNet is for inference only (its BatchNorm is folded away) and stays in "
+                          "eval mode; train the original DCVSMNet", UserWarning, stacklevel=2)
         return super().train(False)
 
     def _apply(self, fn, *args, **kwargs):
@@ -548,22 +587,26 @@ class FastDCVSMNet(nn.Module):
                 raise ValueError(f"{name} must be a floating tensor of normalised images, got {image.dtype}")
         with torch.inference_mode():
             graph = self._graph(left, right)
-            return self._run(left, right) if graph is None else graph(left, right)
+            out = self._run(left, right) if graph is None else graph(left, right)
+        # Outside inference mode a copy is an ordinary tensor, as DCVSMNet's output: the caller may
+        # change it in place or use it in a graph autograd records (one small [B, H, W] copy).
+        return out if torch.is_inference_mode_enabled() else out.clone()
 
     def _graph(self, left: torch.Tensor, right: torch.Tensor) -> _Graph | None:
         if not (self.cuda_graphs and left.is_cuda) or torch.cuda.is_current_stream_capturing():
             return None
         key = (tuple(left.shape), left.dtype, right.dtype, left.device, _precision_state())
-        if key not in self._graphs:
-            if len(self._graphs) >= self.max_graphs:
-                return None  # a small cache: other shapes run eagerly
-            try:
-                self._graphs[key] = _Graph(self._run, left, right)
-            except RuntimeError as error:
-                warnings.warn(f"dcvsmnet: no CUDA graph for input {tuple(left.shape)}, running eagerly: {error}",
-                              RuntimeWarning, stacklevel=3)
-                self._graphs[key] = None
-        return self._graphs[key]
+        with _graphs_lock:  # two threads' first calls of one shape capture it once
+            if key not in self._graphs:
+                if len(self._graphs) >= self.max_graphs:
+                    return None  # a small cache: other shapes run eagerly
+                try:
+                    self._graphs[key] = _Graph(self._run, left, right)
+                except RuntimeError as error:
+                    warnings.warn(f"dcvsmnet: no CUDA graph for input {tuple(left.shape)}, running eagerly: "
+                                  f"{error}", RuntimeWarning, stacklevel=3)
+                    self._graphs[key] = None
+            return self._graphs[key]
 
     def _run(self, left: torch.Tensor, right: torch.Tensor) -> torch.Tensor:
         """The network, eagerly: inputs in the weights' dtype and layout, autocast for low precision

@@ -45,16 +45,17 @@ def _as_batch(name: str, image) -> tuple[torch.Tensor, bool]:
     return t, batched
 
 
-def parse_device(text: str) -> torch.device:
-    """'cpu', 'cuda', 'cuda:1' -> torch.device, with a ValueError naming --device for anything else."""
+def parse_device(text, name: str = "--device") -> torch.device:
+    """'cpu', 'cuda', 'cuda:1' (or a torch.device) -> torch.device, with a ValueError naming `name`
+    (the option, or the argument of a library call) for anything else or a missing GPU."""
     try:
         device = torch.device(text)
     except (RuntimeError, TypeError):
-        raise ValueError(f"--device must be cpu or cuda (or cuda:N), got {text!r}") from None
+        raise ValueError(f"{name} must be cpu or cuda (or cuda:N), got {text!r}") from None
     if device.type not in ("cpu", "cuda"):
-        raise ValueError(f"--device must be cpu or cuda (or cuda:N), got {text!r}")
+        raise ValueError(f"{name} must be cpu or cuda (or cuda:N), got {text!r}")
     if device.type == "cuda" and not torch.cuda.is_available():
-        raise ValueError(f"--device {text}: no CUDA GPU is available")
+        raise ValueError(f"{name} {text}: no CUDA GPU is available")
     return device
 
 

@@ -27,7 +27,7 @@ def load_pretrained(max_disp: int = 192, ops: str | OpSet = "ext", device="cpu")
     max_disp: the disparity range to search (a multiple of 32). The weights do not depend on it (the
     3-D convolutions slide along the disparity axis), so a smaller range is faster on small scenes.
     """
-    device = parse_device(device) if isinstance(device, str) else device
+    device = parse_device(device, name="device")
     if not has_pretrained():
         raise FileNotFoundError(f"no pretrained weights in this installation ({WEIGHTS} is missing)")
     return load_checkpoint(WEIGHTS, ops=ops, max_disp=max_disp).to(device)
