@@ -245,9 +245,9 @@ def infer(args) -> int:
 
     model = build_model(args)
     max_disp = getattr(getattr(model, "config", None), "max_disp", 0)
-    if targets[0].suffix.lower() == ".png" and max_disp > 65535 / 256:
-        raise UsageError(f"--max-disp {max_disp}: a KITTI 16-bit .png holds disparities up to 255.996 px; "
-                         "write .pfm or .npy")
+    if targets[0].suffix.lower() == ".png" and max_disp > io.KITTI_MAX_DISPARITY:
+        raise UsageError(f"--max-disp {max_disp}: a KITTI 16-bit .png holds disparities up to "
+                         f"{io.KITTI_MAX_DISPARITY:.3f} px; write .pfm or .npy")
     calib = read_calib(args.calib) if args.calib else None
     images = []
     for lp, rp in pairs:

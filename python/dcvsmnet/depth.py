@@ -16,6 +16,11 @@ import numpy as np
 import torch
 
 
+def _finite_number(value) -> bool:
+    """numbers.Real takes numpy scalars too (a focal read from a float32 matrix); bools are no numbers here."""
+    return isinstance(value, numbers.Real) and not isinstance(value, (bool, np.bool_)) and math.isfinite(value)
+
+
 @dataclass(frozen=True)
 class StereoGeometry:
     """What turns disparity into depth: focal length (px), baseline (the depth's unit), doffs (px)."""
@@ -25,15 +30,13 @@ class StereoGeometry:
     doffs: float = 0.0
 
     def __post_init__(self) -> None:
+        for name in ("focal", "baseline"):
+            if not (_finite_number(getattr(self, name)) and getattr(self, name) > 0):
+                raise ValueError(f"{name} must be a positive number, got {getattr(self, name)!r}")
+        if not _finite_number(self.doffs):
+            raise ValueError(f"doffs must be a finite number, got {self.doffs!r}")
         for name in ("focal", "baseline", "doffs"):
-            value = getattr(self, name)
-            # numbers.Real: numpy scalars too (a focal read from a float32 matrix); bools are no numbers here
-            number = isinstance(value, numbers.Real) and not isinstance(value, (bool, np.bool_))
-            if name == "doffs" and not (number and math.isfinite(value)):
-                raise ValueError(f"doffs must be a finite number, got {value!r}")
-            if name != "doffs" and not (number and math.isfinite(value) and value > 0):
-                raise ValueError(f"{name} must be a positive number, got {value!r}")
-            object.__setattr__(self, name, float(value))  # plain floats in the arithmetic and the repr
+            object.__setattr__(self, name, float(getattr(self, name)))  # plain floats in the arithmetic and the repr
 
     @classmethod
     def from_calib(cls, path) -> "StereoGeometry":

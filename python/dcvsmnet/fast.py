@@ -511,7 +511,7 @@ class _Graph:
             return self.out.clone()
 
 
-_graphs_lock = threading.Lock()
+_graphs_lock = threading.Lock()  # module-level, not an attribute: a FastDCVSMNet pickles (torch.save)
 
 
 class FastDCVSMNet(nn.Module):

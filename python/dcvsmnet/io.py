@@ -154,17 +154,21 @@ def read_kitti_disparity(path) -> np.ndarray:
     return image.astype(np.float32) / 256.0
 
 
+KITTI_MAX_DISPARITY = 65535 / 256  # the largest disparity a KITTI 16-bit PNG holds, in px
+
+
 def write_kitti_disparity(path, disparity: np.ndarray) -> None:
     """float [H, W] disparity -> 16-bit PNG of disparity x 256, as the KITTI devkit writes it: NaN, inf
     and disparities <= 0 are 0 (invalid); a positive one stays valid (at least 1/256). ValueError for a
-    disparity over the format's 65535/256 px (write .pfm or .npy) rather than a clipped wrong value."""
+    disparity over the format's KITTI_MAX_DISPARITY px (write .pfm or .npy) rather than a clipped wrong value."""
     disparity = _real_array(disparity, "write_kitti_disparity").astype(np.float64)
     if disparity.ndim != 2:
         raise ValueError(f"write_kitti_disparity takes [H, W], got shape {disparity.shape}")
     valid = np.isfinite(disparity) & (disparity > 0)
-    scaled = np.where(valid, np.maximum(np.round(np.where(valid, disparity, 0.0) * 256.0), 1.0), 0.0)
+    scaled = np.zeros_like(disparity)
+    scaled[valid] = np.maximum(np.round(disparity[valid] * 256.0), 1.0)
     if scaled.max() > 65535:
-        raise ValueError(f"{path}: disparity {disparity[valid].max():.6g} px is over the {65535 / 256:.3f} px "
+        raise ValueError(f"{path}: disparity {disparity[valid].max():.6g} px is over the {KITTI_MAX_DISPARITY:.3f} px "
                          "a KITTI 16-bit PNG holds; write a .pfm or .npy file")
     write_png(path, scaled.astype(np.uint16))
 

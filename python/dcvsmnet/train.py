@@ -384,7 +384,8 @@ class Trainer:
         if self.process.world_size > 1:
             dist.all_reduce(reported)  # SUM: gloo has no AVG
             reported = reported / self.process.world_size
-        finite = bool(torch.isfinite(reported))
+        value = reported.item()  # the step's one read back from the device
+        finite = math.isfinite(value)
         if c.clip_grad is not None:
             # The gradients are the same on every process after DDP's reduction, and so is their norm.
             norm = torch.nn.utils.clip_grad_norm_(self.model.parameters(), c.clip_grad)
@@ -393,7 +394,7 @@ class Trainer:
             self.optimizer.zero_grad(set_to_none=True)
             return math.nan  # the log counts the step as skipped
         self.optimizer.step()
-        return float(reported)
+        return value
 
     # -- validation
     @torch.no_grad()
