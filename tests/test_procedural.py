@@ -2,6 +2,7 @@
 photo-consistency of the two views, determinism, plausible statistics, the Dataset, argument errors."""
 
 import dataclasses
+import sys
 
 import numpy as np
 import pytest
@@ -9,6 +10,7 @@ import torch
 import torch.nn.functional as F
 
 from conftest import devices
+import dcvsmnet.train  # noqa: F401  (the module, looked up in sys.modules: dcvsmnet.train is also a function)
 from dcvsmnet import procedural
 from dcvsmnet.procedural import ProceduralStereo, Scene, draw_scenes, generate, render
 
@@ -233,13 +235,30 @@ def test_dataset_with_dataloader_workers():
     assert len(dataset) == 4
     batches = list(torch.utils.data.DataLoader(dataset, batch_size=2, num_workers=2))
     assert len(batches) == 2 and batches[1]["left"].shape == (2, 3, 32, 64)
-    expected = generate([3 * 1_000_003 + i for i in (2, 3)], 32, 64, max_disp=32)
+    expected = generate([procedural.dataset_seed(3, i) for i in (2, 3)], 32, 64, max_disp=32)
     for name in expected:
         torch.testing.assert_close(batches[1][name], expected[name], atol=1e-6, rtol=0)
     assert set(dataset[-1]) == {"left", "right", "disparity", "nonoccluded"}
     torch.testing.assert_close(dataset[-1]["disparity"], dataset[3]["disparity"])
     with pytest.raises(IndexError, match="index 4 out of range"):
         dataset[4]
+
+
+def test_dataset_scenes_are_none_that_training_draws():
+    # The shipped weights were trained on procedural scenes of seed 0 (dcvsmnet.train): a ProceduralStereo
+    # set must not hand those back as a "held-out" set, and sets of different seeds share no scene.
+    train = sys.modules["dcvsmnet.train"]
+    first, last = procedural.dataset_seed(0, 0), procedural.dataset_seed(2**28 - 1, 2**32 - 1)
+    assert train._training_seed(train.MAX_SEED - 1, 2**40 - 1) < first
+    assert last < train._validation_seed(0, 0) and last < 2**63
+    assert procedural.dataset_seed(0, 2**32 - 1) < procedural.dataset_seed(1, 0)
+    assert len({procedural.dataset_seed(s, i) for s in range(3) for i in range(3)}) == 9
+
+
+def test_generate_refuses_cuda_without_a_gpu(monkeypatch):
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    with pytest.raises(ValueError, match="'cuda': this torch has no usable CUDA device"):
+        generate([0], 32, 32, device="cuda")
 
 
 def test_never_loads_the_held_out_motorcycle(monkeypatch):
@@ -284,6 +303,8 @@ def test_generate_argument_errors(kwargs, message):
     ((4, 32, "64"), {}, "width must be an int >= 32, got '64'"),
     ((4, 32, 32), dict(seed=-2), "seed must be an int >= 0, got -2"),
     ((4, 32, 32), dict(max_disp=1.5), "max_disp must be an int >= 1, got 1.5"),
+    ((4, 32, 32), dict(seed=2**28), r"seed must be < 2\*\*28, got 268435456"),
+    ((2**32 + 1, 32, 32), {}, r"length must be <= 2\*\*32, got 4294967297"),
 ])
 def test_dataset_argument_errors(args, kwargs, message):
     with pytest.raises(ValueError, match=message):

@@ -20,11 +20,13 @@ by coverage (alpha = clamp(0.5 - f, 0, 1)); disparity and labels stay hard.
 
 Camera differences, per view: Gaussian blur, gamma, gain per channel, bias, Gaussian noise.
 
-Scenes are drawn on the CPU from `random.Random(seed)`, so a sample depends on its seed only (the
-device changes it by float rounding at most); the sensor noise is a crop, at an offset drawn with the
-scene, of one fixed noise field built on the CPU. The texture bank (42 tiles of 384 x 384) is built
-once per process and device. Rendering takes one sample at a time with all its layers at once
-(tensors [1, K, H, W]); on the CPU in bands of rows, each with only the layers that reach it.
+Scenes are drawn on the CPU from `random.Random(seed)`, so a sample depends on its seed only, up to
+float rounding: the device changes it by that much at most, and so does torch's thread count while the
+texture bank is built (images by < 1e-6, disparity and masks not at all). The sensor noise is a crop, at
+an offset drawn with the scene, of one fixed noise field built on the CPU. The texture bank (42 tiles of
+384 x 384) is built once per process and device. Rendering takes one sample at a time with all its
+layers at once (tensors [1, K, H, W]); on the CPU in bands of rows, each with only the layers that reach
+it.
 `skimage.data.stereo_motorcycle` is never loaded: it is our held-out test pair.
 """
 
@@ -111,14 +113,25 @@ def generate(seeds: Sequence[int], height: int, width: int, *, max_disp: int = 1
         device = torch.device(device)
     except (RuntimeError, TypeError) as error:
         raise ValueError(f"device must name a torch device, got {device!r}") from error
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise ValueError(f"device {str(device)!r}: this torch has no usable CUDA device")
     scene = draw_scenes(seeds, height, width, max_disp=max_disp)
     return render(scene, device=device, photometric=photometric)
 
 
+def dataset_seed(seed: int, index: int) -> int:
+    """The scene seed of `ProceduralStereo(..., seed=seed)[index]`. Its range [2**61, 2**61 + 2**60) holds
+    no seed that `dcvsmnet.train` draws (training scenes below 2**60, validation from 2**62), so a
+    ProceduralStereo set never repeats the scenes that the shipped weights were trained or selected on."""
+    return 2**61 + seed * 2**32 + index
+
+
 class ProceduralStereo(torch.utils.data.Dataset):
-    """`length` procedural samples; item i is `generate([seed * 1_000_003 + i], ...)` on the CPU without
+    """`length` procedural samples; item i is `generate([dataset_seed(seed, i)], ...)` on the CPU without
     the batch dimension: {"left", "right": [3, H, W], "disparity", "nonoccluded": [H, W]}.
-    height and width: any ints >= 32."""
+    height and width: any ints >= 32; seed < 2**28, length <= 2**32 (sets of different seeds share no
+    scene). The texture bank is built here, so that DataLoader workers forked from this process share it
+    instead of building their own."""
 
     def __init__(self, length: int, height: int, width: int, *, seed: int = 0, max_disp: int = 192):
         _check_int("length", length, 1)
@@ -126,7 +139,12 @@ class ProceduralStereo(torch.utils.data.Dataset):
         _check_int("width", width, MIN_SIZE)
         _check_int("seed", seed, 0)
         _check_int("max_disp", max_disp, 1)
+        if seed >= 2**28:
+            raise ValueError(f"seed must be < 2**28, got {seed}")
+        if length > 2**32:
+            raise ValueError(f"length must be <= 2**32, got {length}")
         self.length, self.height, self.width, self.seed, self.max_disp = length, height, width, seed, max_disp
+        _texture_atlas(torch.device("cpu"))
 
     def __len__(self) -> int:
         return self.length
@@ -137,7 +155,7 @@ class ProceduralStereo(torch.utils.data.Dataset):
         if not -self.length <= index < self.length:
             raise IndexError(f"index {index} out of range for {self.length} samples")
         index = int(index) % self.length
-        batch = generate([self.seed * 1_000_003 + index], self.height, self.width, max_disp=self.max_disp)
+        batch = generate([dataset_seed(self.seed, index)], self.height, self.width, max_disp=self.max_disp)
         return {name: value[0] for name, value in batch.items()}
 
 
@@ -622,11 +640,18 @@ def _procedural_tiles(g: torch.Generator) -> torch.Tensor:
         tiles.append(image)
     for count in (40, 120, 300):  # cells (stones, tiles): Voronoi regions with dark seams
         points = rand(count, 2) * s
-        d = ((yy.reshape(-1, 1) - points[:, 0]) ** 2 + (xx.reshape(-1, 1) - points[:, 1]) ** 2).sqrt()
-        two = d.topk(2, dim=1, largest=False)
+        # The two nearest points of each pixel, 32 rows at a time: all pixels at once would hold a
+        # [S * S, count] distance matrix (177 MB for 300 cells) in every process that builds the bank.
+        nearest, distances = [], []
+        for y, x in zip(yy.reshape(-1, 1).split(32 * s), xx.reshape(-1, 1).split(32 * s)):
+            d = ((y - points[:, 0]) ** 2 + (x - points[:, 1]) ** 2).sqrt()
+            two = d.topk(2, dim=1, largest=False)
+            nearest.append(two.indices[:, 0])
+            distances.append(two.values)
+        nearest, distances = torch.cat(nearest), torch.cat(distances)
         colours = 0.2 + 0.6 * rand(count, 3)
-        image = colours[two.indices[:, 0]].t().reshape(3, s, s)
-        seam = ((two.values[:, 1] - two.values[:, 0]) < 1.5).reshape(s, s)
+        image = colours[nearest].t().reshape(3, s, s)
+        seam = ((distances[:, 1] - distances[:, 0]) < 1.5).reshape(s, s)
         tiles.append(torch.where(seam, 0.1, image) + 0.05 * noise(1.0))
     return torch.stack(tiles).clamp(0, 1)
 
