@@ -11,6 +11,8 @@ import torch
 import dcvsm_ext
 from dcvsm_ext.testing import KITTI_SHAPES, OPS, make_inputs
 
+_DESCRIPTION = "Each fused op against its reference at the KITTI working size, on this machine."  # also under -OO
+
 
 def median_ms(fn, repeats):
     fn()
@@ -23,9 +25,11 @@ def median_ms(fn, repeats):
 
 
 def main():
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--repeats", type=int, default=3)
+    parser = argparse.ArgumentParser(prog="python -m dcvsm_ext", description=_DESCRIPTION)
+    parser.add_argument("--repeats", type=int, default=3, help="timed calls per op (>= 1; default 3)")
     args = parser.parse_args()
+    if args.repeats < 1:
+        parser.error(f"--repeats must be >= 1, got {args.repeats}")
     print(f"dcvsm_ext on {torch.get_num_threads()} CPU threads, torch {torch.__version__}, "
           f"CUDA kernels: {dcvsm_ext.has_cuda()}")
     print(f"{'op':<25}{'shape':<42}{'reference ms':>13}{'fused ms':>10}{'speedup':>9}  max |diff|")

@@ -36,6 +36,8 @@ def check_positive_int(name: str, value) -> None:
         raise TypeError(f"{name} must be an int, got {type(value).__name__}")
     if value < 1:
         raise ValueError(f"{name} must be >= 1, got {value}")
+    if value >= 2**63:  # the ops' schemas take int64
+        raise ValueError(f"{name} must be < 2**63, got {value}")
 
 
 def check_feature_pair(left, right, max_disp) -> None:

@@ -6,10 +6,29 @@ backward ops, which have kernels of their own (csrc/cpu, csrc/cuda).
 
 from __future__ import annotations
 
+import functools
+
 import torch
 from torch._prims_common import suggest_memory_format
 
 _ops = torch.ops.dcvsm_ext
+
+
+def _register_fake(name: str):
+    """torch.library.register_fake plus the device check of the real kernels: a raw call that mixes a
+    meta tensor with others is dispatched here, and would return uninitialised memory."""
+    def register(fn):
+        @functools.wraps(fn)
+        def fake(*args):
+            devices = {a.device for a in args if isinstance(a, torch.Tensor)}
+            if len(devices) > 1:
+                listed = ", ".join(sorted(map(str, devices)))
+                raise RuntimeError(f"{name}: all tensors must be on one device, got {listed}")
+            return fn(*args)
+
+        return torch.library.register_fake(name)(fake)
+
+    return register
 
 
 def _channels_last_pair(left, right):
@@ -36,39 +55,39 @@ def _pair_fake(grad_volume, left, right, *args):
             torch.empty(right.shape, dtype=right.dtype, device=right.device))
 
 
-torch.library.register_fake("dcvsm_ext::gwc_volume")(_volume_fake(lambda c, g: g, keeps_channels_last=True))
-torch.library.register_fake("dcvsm_ext::gwc_subtract_volume")(_volume_fake(lambda c, g: g, keeps_channels_last=True))
-torch.library.register_fake("dcvsm_ext::norm_correlation_volume")(_volume_fake(lambda c: 1))
-torch.library.register_fake("dcvsm_ext::concat_volume")(_volume_fake(lambda c: 2 * c))
+_register_fake("dcvsm_ext::gwc_volume")(_volume_fake(lambda c, g: g, keeps_channels_last=True))
+_register_fake("dcvsm_ext::gwc_subtract_volume")(_volume_fake(lambda c, g: g, keeps_channels_last=True))
+_register_fake("dcvsm_ext::norm_correlation_volume")(_volume_fake(lambda c: 1))
+_register_fake("dcvsm_ext::concat_volume")(_volume_fake(lambda c: 2 * c))
 for _name in ("gwc_volume", "gwc_subtract_volume", "norm_correlation_volume"):
-    torch.library.register_fake(f"dcvsm_ext::{_name}_backward")(_pair_fake)
+    _register_fake(f"dcvsm_ext::{_name}_backward")(_pair_fake)
 
 
-@torch.library.register_fake("dcvsm_ext::concat_volume_backward")
+@_register_fake("dcvsm_ext::concat_volume_backward")
 def _(grad_volume):
     b, c2, _, h, w = grad_volume.shape
     return grad_volume.new_empty([b, c2 // 2, h, w]), grad_volume.new_empty([b, c2 // 2, h, w])
 
 
-@torch.library.register_fake("dcvsm_ext::topk_regression")
+@_register_fake("dcvsm_ext::topk_regression")
 def _(cost, k):
     b, _, h, w = cost.shape
     return cost.new_empty([b, 1, h, w]), cost.new_empty([b, k, h, w], dtype=torch.long), cost.new_empty([b, k, h, w])
 
 
-@torch.library.register_fake("dcvsm_ext::topk_regression_backward")
+@_register_fake("dcvsm_ext::topk_regression_backward")
 def _(grad_disparity, indices, probs, max_disp):
     b, _, h, w = probs.shape
     return probs.new_empty([b, max_disp, h, w])
 
 
-@torch.library.register_fake("dcvsm_ext::context_upsample")
+@_register_fake("dcvsm_ext::context_upsample")
 def _(disparity, weights):
     b, _, h, w = disparity.shape
     return disparity.new_empty([b, 4 * h, 4 * w])
 
 
-@torch.library.register_fake("dcvsm_ext::context_upsample_backward")
+@_register_fake("dcvsm_ext::context_upsample_backward")
 def _(grad_upsampled, disparity, weights):
     # Contiguous, as the kernels return them (empty_like would keep a channels-last weights' strides).
     return (torch.empty(disparity.shape, dtype=disparity.dtype, device=disparity.device),
@@ -151,7 +170,7 @@ for _name in ("gwc_volume", "gwc_subtract_volume", "norm_correlation_volume", "c
                                     setup_context=_no_context)
 
 
-@torch.library.register_fake("dcvsm_ext::conv_epilogue")
+@_register_fake("dcvsm_ext::conv_epilogue")
 def _(x, bias, residual, negative_slope):
     # The layout rule of epilogue_args (csrc/epilogue.h): x's own if dense channels-last, else contiguous.
     fmt = suggest_memory_format(x)
@@ -186,7 +205,7 @@ def _epilogue_backward(ctx, grad):
 torch.library.register_autograd("dcvsm_ext::conv_epilogue", _epilogue_backward, setup_context=_epilogue_setup)
 
 
-@torch.library.register_fake("dcvsm_ext::conv3x3_winograd")
+@_register_fake("dcvsm_ext::conv3x3_winograd")
 def _(x, weight, bias, residual, negative_slope, dilation):
     b, _, h, w = x.shape
     return torch.empty([b, weight.shape[0], h, w], dtype=x.dtype, device=x.device, memory_format=torch.channels_last)

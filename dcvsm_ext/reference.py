@@ -113,7 +113,9 @@ def topk_regression(cost: torch.Tensor, k: int = 2) -> torch.Tensor:
     _checks.check_topk(cost, k)
     b, d, h, w = cost.shape
     samples = torch.arange(d, dtype=cost.dtype, device=cost.device).view(1, d, 1, 1).expand(b, d, h, w)
-    _, order = cost.sort(1, True)
+    # Stable, so that among equal costs the smaller disparity ranks first, as in the fused op (an
+    # unstable sort keeps index order only for short rows: from D = 17 on, flat costs picked others).
+    _, order = cost.sort(dim=1, descending=True, stable=True)
     top = order[:, :k]
     prob = F.softmax(torch.gather(cost, 1, top), 1)
     return torch.sum(torch.gather(samples, 1, top) * prob, dim=1, keepdim=True)
@@ -128,6 +130,8 @@ def context_upsample(disparity: torch.Tensor, weights: torch.Tensor) -> torch.Te
     """
     _checks.check_upsample(disparity, weights)
     b, c, h, w = disparity.shape
+    if disparity.numel() == 0:  # unfold and reshape refuse empty tensors
+        return weights.new_zeros(b, 4 * h, 4 * w)
     unfolded = F.unfold(disparity, 3, 1, 1).reshape(b, -1, h, w)
     unfolded = F.interpolate(unfolded, (h * 4, w * 4), mode="nearest").reshape(b, 9, h * 4, w * 4)
     return (unfolded * weights).sum(1)
@@ -158,5 +162,9 @@ def conv3x3_winograd(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor, 
     -> Tensor[B, K, H, W].
     """
     _checks.check_conv3x3(x, weight, bias, residual, negative_slope, dilation)
-    y = F.conv2d(x, weight, None, 1, dilation, dilation)
+    if x.numel() == 0 or weight.shape[0] == 0:  # conv2d refuses empty inputs and outputs
+        return x.new_zeros(x.shape[0], weight.shape[0], *x.shape[2:])
+    # In x's dtype, as the fused op: under autocast conv2d would compute in 16 bits.
+    with torch.autocast(x.device.type, enabled=False):
+        y = F.conv2d(x, weight, None, 1, dilation, dilation)
     return conv_epilogue(y, bias, residual, negative_slope)

@@ -1,6 +1,9 @@
 """Bad input gets a clear error naming the argument, from the fused ops and the references alike, and
 a direct call of a raw op with bad input raises instead of crashing the process."""
 
+import subprocess
+import sys
+
 import pytest
 import torch
 
@@ -27,6 +30,7 @@ VOLUME_ERRORS = [
     ("gwc_volume", (L, R, 4, 0), ValueError, "num_groups must be >= 1, got 0"),
     ("gwc_volume", (L, R, 0, 2), ValueError, "max_disp must be >= 1, got 0"),
     ("gwc_volume", (L, R, 4.0, 2), TypeError, "max_disp must be an int"),
+    ("gwc_volume", (L, R, 2**70, 2), ValueError, "max_disp must be < 2**63, got 1180591620717411303424"),
     ("gwc_volume", (L.numpy(), R, 4, 2), TypeError, "left must be a torch.Tensor"),
     ("gwc_subtract_volume", (L, R, 4, 5), ValueError, "num_groups (5) must divide the channel count C (8)"),
     ("gwc_subtract_volume", (L, feats(2, 8, 4, 6), 4, 2), ValueError, "left and right must have the same shape"),
@@ -118,3 +122,15 @@ def test_double_backward_raises_instead_of_giving_zeros(op, args):
     first = reference_out[0] if isinstance(reference_out, tuple) else reference_out
     (grad,) = torch.autograd.grad(first.pow(2).sum(), args[0], create_graph=True)
     torch.autograd.grad(grad.pow(2).sum(), args[0], allow_unused=True)
+
+
+@pytest.mark.parametrize("flags, args, code, text", [
+    ([], ["--repeats", "0"], 2, "--repeats must be >= 1, got 0"),
+    (["-OO"], ["--help"], 0, "Each fused op against its reference"),  # -OO strips the docstrings
+])
+def test_module_entry_point_arguments(tmp_path, flags, args, code, text):
+    # From tmp_path: `-m` puts the working folder first on sys.path, and the source tree's dcvsm_ext has no build.
+    run = subprocess.run([sys.executable, *flags, "-m", "dcvsm_ext", *args], cwd=tmp_path, capture_output=True,
+                         text=True, timeout=300)
+    assert run.returncode == code, run.stderr
+    assert text in run.stdout + run.stderr

@@ -199,6 +199,18 @@ def test_topk_regression_prefers_smaller_disparity_at_ties():
 
 
 @pytest.mark.parametrize("device", devices())
+@pytest.mark.parametrize("d", [4, 17, 48, 200])  # an unstable sort keeps index order only for short rows
+def test_topk_regression_ties_match_the_reference(device, d):
+    """Exactly equal costs (textureless or zero-padded regions): fused and reference both take the
+    smaller disparity first, for flat rows and for random ties."""
+    flat = torch.zeros(1, d, 2, 3, dtype=torch.float64, device=device)
+    assert dcvsm_ext.topk_regression(flat, 2).eq(0.5).all() and reference.topk_regression(flat, 2).eq(0.5).all()
+    cost = torch.randint(0, 3, (2, d, 4, 5), generator=torch.Generator().manual_seed(d)).double().to(device)
+    got, expected = dcvsm_ext.topk_regression(cost, 3), reference.topk_regression(cost, 3)
+    torch.testing.assert_close(got, expected, rtol=0, atol=1e-12)
+
+
+@pytest.mark.parametrize("device", devices())
 @pytest.mark.parametrize("k", [1, 2, 12])  # on CUDA: the register lists (k <= 8) and the selection passes
 def test_topk_regression_ranks_nan_first_as_the_reference(device, k):
     """A NaN cost ranks above every other (as torch.topk): that pixel's disparity is NaN, as the
@@ -226,6 +238,39 @@ def test_compiled_context_upsample_backward_with_channels_last_weights():
     expected = torch.autograd.grad(dcvsm_ext.context_upsample(disparity, weights).pow(2).sum(), (disparity, weights))
     for g, e in zip(got, expected):
         torch.testing.assert_close(g, e, rtol=0, atol=0)
+
+
+@pytest.mark.parametrize("op, shapes", [
+    ("context_upsample", [(0, 1, 2, 3), (0, 9, 8, 12)]),
+    ("context_upsample", [(1, 1, 0, 3), (1, 9, 0, 12)]),
+    ("conv3x3_winograd", [(1, 2, 0, 4), (3, 2, 3, 3), (3,)]),
+    ("conv3x3_winograd", [(0, 2, 4, 4), (3, 2, 3, 3), (3,)]),
+    ("conv3x3_winograd", [(1, 2, 4, 4), (0, 2, 3, 3), (0,)]),
+])
+def test_empty_sizes_agree_with_the_reference(op, shapes):
+    args = [torch.rand(shape, dtype=torch.float64) for shape in shapes]
+    got, expected = getattr(dcvsm_ext, op)(*args), getattr(reference, op)(*args)
+    assert got.shape == expected.shape and got.numel() == 0
+
+
+def test_conv3x3_reference_under_autocast_computes_in_the_input_dtype():
+    x, weight, bias = torch.rand(1, 2, 5, 6), torch.rand(3, 2, 3, 3), torch.rand(3)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        got = dcvsm_ext.conv3x3_winograd(x, weight, bias, None, 0.1)
+        expected = reference.conv3x3_winograd(x, weight, bias, None, 0.1)
+    assert got.dtype == expected.dtype == torch.float32
+    torch.testing.assert_close(got, expected, rtol=1e-5, atol=1e-5)
+
+
+@pytest.mark.parametrize("call", [
+    lambda cpu, meta: torch.ops.dcvsm_ext.gwc_volume(cpu, meta, 3, 2),
+    lambda cpu, meta: torch.ops.dcvsm_ext.concat_volume(meta, cpu, 3),
+])
+def test_raw_ops_refuse_a_meta_tensor_beside_a_real_one(call):
+    # The dispatcher sends such a call to the fake kernel, which must not hand back uninitialised memory.
+    cpu = torch.rand(1, 4, 3, 5)
+    with pytest.raises(RuntimeError, match="all tensors must be on one device, got cpu, meta"):
+        call(cpu, cpu.to("meta"))
 
 
 def test_empty_batch():
