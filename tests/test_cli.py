@@ -157,7 +157,7 @@ def user_errors(tmp_path):
         (["infer", str(good), str(right), "-o", out, "--max-disp", "100"], "max_disp must be a positive multiple of 32"),
         (["infer", str(good), str(right), "-o", str(tmp_path / "o.tif")], "unknown output format"),
         (["infer", str(good), str(right), "-o", out, "--checkpoint", str(tmp_path / "broken.ckpt")],
-         "matches none of"),
+         "fits none of the authors' variants"),
         (["infer", str(good), str(right), "-o", out, "--checkpoint", str(tmp_path / "broken.ckpt"),
           "--cost-volumes", "gwc,norm_correlation"], "missing"),
         (["infer", str(good), str(right), "-o", out, "--checkpoint", str(tmp_path / "broken.ckpt"),

@@ -238,6 +238,8 @@ def test_bad_arguments(tiny_model, tmp_path, kwargs, message):
 def test_bad_model_and_paths(tiny_model, tmp_path):
     with pytest.raises(ValueError, match="model must be a DCVSMNet, got Linear"):
         export_onnx(torch.nn.Linear(2, 2), tmp_path / "m.onnx", H, W)
+    with pytest.raises(ValueError, match="opset must be >= 18"):  # a compiled DCVSMNet passes the model check
+        export_onnx(torch.compile(tiny_model), tmp_path / "m.onnx", H, W, opset=17)
     with pytest.raises(ValueError, match="the folder .*missing does not exist"):
         export_onnx(tiny_model, tmp_path / "missing" / "m.onnx", H, W)
     with pytest.raises(ValueError, match="is a directory"):

@@ -150,3 +150,7 @@ def test_folders_in_place_of_files_are_named(tmp_path):
     with pytest.raises(IsADirectoryError, match="d.pfm: is a folder, not a file to write"):
         io.write_disparity(tmp_path / "d.pfm", np.ones((2, 2)))
     assert [p.name for p in tmp_path.iterdir()] == ["d.pfm"]
+    (tmp_path / "f").write_bytes(b"x")
+    with pytest.raises(NotADirectoryError, match=r"f/sub/d\.pfm: .*f is a file, not a folder"):
+        io.write_disparity(tmp_path / "f" / "sub" / "d.pfm", np.ones((2, 2)))
+    assert (tmp_path / "f").read_bytes() == b"x"

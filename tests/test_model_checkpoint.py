@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import io
 import os
+
+import numpy as np
 import pytest
 import torch
 
@@ -150,10 +153,62 @@ def test_unreadable_or_foreign_files_give_clear_errors(tmp_path):
         load_checkpoint(tensor_file, ops="reference")
     with pytest.raises(ValueError, match="expected a dict with a 'model' state dict"):
         load_checkpoint({"state_dict": {}}, ops="reference")
-    with pytest.raises(ValueError, match="cannot tell the variant.*none of"):
+    with pytest.raises(ValueError, match="fits none of the authors' variants.*the closest is"):
         load_checkpoint({"model": {"module.conv.weight": torch.zeros(1)}}, ops="reference")
+    for name, content in (("empty.pt", b""), ("text.pt", b"hello world\n")):
+        (tmp_path / name).write_bytes(content)
+        with pytest.raises(ValueError, match=rf"cannot read checkpoint .*{name}': not a PyTorch checkpoint \(empty, "):
+            load_checkpoint(tmp_path / name, ops="reference")
+    with pytest.raises(ValueError, match="cannot read checkpoint '<BytesIO>': not a PyTorch checkpoint"):
+        load_checkpoint(io.BytesIO(b"abc"), ops="reference")
+    with pytest.raises(TypeError, match="a checkpoint is a path, a file object or a loaded dict, got int"):
+        load_checkpoint(123, ops="reference")
+    with pytest.raises(ValueError, match=r"keys that are not parameter names \(0\)"):
+        load_checkpoint({"model": {0: torch.zeros(1)}}, ops="reference")
+    unsafe = tmp_path / "numpy.pt"
+    torch.save({"model": {}, "epoch": np.int64(3)}, unsafe)
+    with pytest.raises(ValueError, match=r"Python objects that a safe load .* refuses \(numpy\..*scalar"):
+        load_checkpoint(unsafe, ops="reference")
     with pytest.raises(ValueError, match="invalid 'config'"):
-        load_checkpoint({"format": "dcvsmnet", "config": {"cost_volumes": ["sad"]}, "model": {}}, ops="reference")
+        load_checkpoint({"format": "dcvsmnet", "version": 1, "config": {"cost_volumes": ["sad"]}, "model": {}},
+                        ops="reference")
+
+
+def test_a_file_of_no_variant_names_the_closest_and_what_differs(authors):
+    state = dict(authors["model"])
+    del state["module.spx_2.conv1.bn.running_var"]
+    with pytest.raises(ValueError, match=r"fits none of the authors' variants .*closest is 'gwc_and_norm_correlation': "
+                                         r"missing keys: context\.up_2\.bn\.running_var \(keys as this library"):
+        load_checkpoint({"model": state}, ops="reference")
+
+
+def test_weights_of_another_kind_of_dtype_are_refused(authors):
+    state = dict(authors["model"])
+    state["module.corr_stem.conv.weight"] = state["module.corr_stem.conv.weight"].to(torch.int32)
+    with pytest.raises(ValueError, match=r"wrong dtypes: branches\.1\.stem\.conv\.weight torch\.int32 \(expected floating\)"):
+        load_checkpoint({"model": state}, variant="gwc_and_norm_correlation", ops="reference")
+    state["module.corr_stem.conv.weight"] = authors["model"]["module.corr_stem.conv.weight"].to(torch.complex64)
+    with pytest.raises(ValueError, match=r"wrong dtypes: .* torch\.complex64 \(expected floating\)"):
+        load_checkpoint({"model": state}, variant="gwc_and_norm_correlation", ops="reference")
+
+
+def test_save_refuses_extras_a_safe_load_cannot_read(tmp_path):
+    model, path = DCVSMNet(ops="reference"), tmp_path / "model.ckpt"
+    with pytest.raises(ValueError, match=r"extra entry 'epoch' holds .*numpy.*which a safe load"):
+        save_checkpoint(model, path, step=3, epoch=np.int64(3))
+    with pytest.raises(ValueError, match="config name entries the checkpoint writes itself"):
+        save_checkpoint(model, path, config={"mine": 1})
+    assert not path.exists()
+    save_checkpoint(model, path, epoch=3, metrics={"epe": 1.5, "history": [(1, 2.0)]}, note=None)
+    assert torch.load(path, weights_only=True)["metrics"]["history"] == [(1, 2.0)]
+
+
+def test_other_format_versions_are_refused(tmp_path):
+    path = tmp_path / "model.ckpt"
+    save_checkpoint(DCVSMNet(ops="reference"), path)
+    data = torch.load(path)
+    with pytest.raises(ValueError, match="format version 99; this dcvsmnet reads version 1"):
+        load_checkpoint({**data, "version": 99}, ops="reference")
 
 
 def test_the_disparity_range_is_chosen_at_load_time(tmp_path, authors):

@@ -11,7 +11,9 @@ that differ, never half loaded.
 from __future__ import annotations
 
 import dataclasses
+import io
 import os
+import pickle
 import re
 
 import torch
@@ -86,25 +88,47 @@ def authors_to_ours(state_dict: dict, config: DCVSMNetConfig) -> dict:
     return out
 
 
-def _expected(config: DCVSMNetConfig) -> dict[str, torch.Size]:
-    """Key -> shape of the state dict of `config`, built on the meta device (no memory, no init)."""
+def _expected(config: DCVSMNetConfig) -> dict[str, torch.Tensor]:
+    """Key -> meta tensor (shape, dtype) of the state dict of `config`, built on the meta device (no
+    memory, no init)."""
     with torch.device("meta"):
         model = DCVSMNet.from_config(config, ops="reference")
-    return {k: v.shape for k, v in model.state_dict().items()}
+    return model.state_dict()
+
+
+def _kind(t: torch.Tensor) -> str:
+    """What load_state_dict's copy keeps exactly: floating tensors take any floating dtype, counters
+    (BatchNorm's num_batches_tracked) any integer one; a complex or bool tensor fits neither."""
+    if t.is_complex() or t.dtype == torch.bool:
+        return str(t.dtype).removeprefix("torch.")
+    return "floating" if t.is_floating_point() else "integer"
+
+
+def _mismatches(state_dict: dict, config: DCVSMNetConfig) -> tuple[set, set, list, list]:
+    """(missing keys, unexpected keys, "key shape (expected ...)" lines, "key dtype (expected ...)" lines)
+    of `state_dict` against the model of `config`."""
+    expected = _expected(config)
+    common = sorted(expected.keys() & state_dict.keys())
+    shapes = [f"{k} {tuple(state_dict[k].shape)} (expected {tuple(expected[k].shape)})"
+              for k in common if state_dict[k].shape != expected[k].shape]
+    dtypes = [f"{k} {state_dict[k].dtype} (expected {_kind(expected[k])})"
+              for k in common if _kind(state_dict[k]) != _kind(expected[k])]
+    return expected.keys() - state_dict.keys(), state_dict.keys() - expected.keys(), shapes, dtypes
 
 
 def _differences(state_dict: dict, config: DCVSMNetConfig) -> str:
-    """'' when `state_dict` fits `config` exactly, else what is missing, unexpected or misshapen."""
-    expected = _expected(config)
-    missing = expected.keys() - state_dict.keys()
-    unexpected = state_dict.keys() - expected.keys()
-    shapes = sorted(f"{k} {tuple(state_dict[k].shape)} (expected {tuple(s)})"
-                    for k, s in expected.items() if k in state_dict and state_dict[k].shape != s)
-    everything = expected.keys() | state_dict.keys()
+    """'' when `state_dict` fits `config` exactly, else what is missing, unexpected, misshapen or of
+    another kind of dtype."""
+    missing, unexpected, shapes, dtypes = _mismatches(state_dict, config)
+    everything = missing | state_dict.keys()  # the keys of both
     parts = [f"{label}: {text}" for label, text in (
         ("missing keys", _summarize(missing, everything)), ("unexpected keys", _summarize(unexpected, everything)),
-        ("wrong shapes", ", ".join(shapes))) if text]
+        ("wrong shapes", ", ".join(shapes)), ("wrong dtypes", _first(dtypes))) if text]
     return "; ".join(parts)
+
+
+def _first(items: list[str], most: int = 12) -> str:
+    return ", ".join(items[:most]) + (f" (+{len(items) - most} more)" if len(items) > most else "")
 
 
 def _prefixes(key: str) -> list[str]:
@@ -124,7 +148,12 @@ def _summarize(keys: set[str], everything: set[str], most: int = 12) -> str:
             listed[prefix] = listed.get(prefix, 0) + 1
     items = sorted({next((p if p == key else p + ".*") for p in _prefixes(key) if listed[p] == counts[p])
                     for key in keys})
-    return ", ".join(items[:most]) + (f" (+{len(items) - most} more)" if len(items) > most else "")
+    return _first(items, most)
+
+
+def _distance(state_dict: dict, config: DCVSMNetConfig) -> int:
+    """How many keys of the authors' `state_dict` do not fit the model of `config`."""
+    return sum(map(len, _mismatches(authors_to_ours(state_dict, config), config)))
 
 
 def authors_variants(state_dict: dict) -> list[str]:
@@ -136,17 +165,35 @@ def authors_variants(state_dict: dict) -> list[str]:
             if not _differences(authors_to_ours(state_dict, VARIANTS[name]), VARIANTS[name])]
 
 
+_RESERVED = ("format", "version", "config", "model")
+
+
 def save_checkpoint(model: DCVSMNet, path: str | os.PathLike, **extra) -> None:
     """Write `model` (its config and state dict, plus `extra` entries such as the epoch) to `path`.
 
     Atomic: written to a temporary file beside `path`, then renamed over it. A `torch.compile`d
-    DCVSMNet is saved as the network it wraps.
+    DCVSMNet is saved as the network it wraps. `extra` values must be what `torch.load(weights_only=True)`
+    reads back (plain Python values, tensors, and dicts / lists / tuples of them), as `load_checkpoint`
+    reads files that way.
     """
     model = getattr(model, "_orig_mod", model)  # torch.compile's wrapper
     if not isinstance(model, DCVSMNet):
         hint = (": save the DCVSMNet given to optimize_for_inference (its BatchNorm is folded away here)"
                 if hasattr(model, "net") and isinstance(model.net, DCVSMNet) else "")
         raise ValueError(f"save_checkpoint writes a DCVSMNet, got {type(model).__name__}{hint}")
+    reserved = sorted(set(extra) & set(_RESERVED))
+    if reserved:
+        raise ValueError(f"save_checkpoint: {', '.join(reserved)} name entries the checkpoint writes itself; "
+                         "give the extra entries other names")
+    for name, value in extra.items():
+        buffer = io.BytesIO()
+        torch.save(value, buffer)
+        buffer.seek(0)
+        unsafe = torch.serialization.get_unsafe_globals_in_checkpoint(buffer)
+        if unsafe:
+            raise ValueError(f"save_checkpoint: extra entry {name!r} holds {', '.join(unsafe)}, which a safe "
+                             "load (torch.load(weights_only=True)) refuses; pass plain Python values, tensors, "
+                             "and dicts / lists / tuples of them (e.g. int(x) for a numpy integer)")
     # CPU tensors: a file written during GPU training loads anywhere with a plain torch.load.
     state_dict = {k: v.detach().cpu() for k, v in model.state_dict().items()}
     payload = {**extra, "format": FORMAT, "version": VERSION, "config": model.config.to_dict(), "model": state_dict}
@@ -157,15 +204,32 @@ def save_checkpoint(model: DCVSMNet, path: str | os.PathLike, **extra) -> None:
 def _read(source) -> dict:
     if isinstance(source, dict):
         return source
+    if isinstance(source, (str, os.PathLike)):
+        name = os.fspath(source)
+    elif hasattr(source, "read"):
+        name = getattr(source, "name", f"<{type(source).__name__}>")
+    else:
+        raise TypeError(f"a checkpoint is a path, a file object or a loaded dict, got {type(source).__name__}")
     try:
         data = torch.load(source, map_location="cpu", weights_only=True)
     except FileNotFoundError:
         raise
     except Exception as exc:
-        raise ValueError(f"cannot read checkpoint {os.fspath(source)!r}: {exc}") from exc
+        raise ValueError(f"cannot read checkpoint {name!r}: {_load_error(exc)}") from exc
     if not isinstance(data, dict):
-        raise ValueError(f"checkpoint {os.fspath(source)!r} holds a {type(data).__name__}, not a dict")
+        raise ValueError(f"checkpoint {name!r} holds a {type(data).__name__}, not a dict")
     return data
+
+
+def _load_error(exc: Exception) -> str:
+    """What a failed torch.load means, in one line (its own message is a page, with advice to load unsafely)."""
+    unsafe = re.findall(r"Unsupported global: GLOBAL (\S+)", str(exc))
+    if unsafe:
+        return (f"it holds Python objects that a safe load (torch.load(weights_only=True)) refuses "
+                f"({', '.join(unsafe)}); checkpoints are only read that way")
+    if isinstance(exc, (EOFError, IndexError, KeyError, pickle.UnpicklingError)) or not str(exc):
+        return f"not a PyTorch checkpoint (empty, truncated or another kind of file; {type(exc).__name__})"
+    return f"{type(exc).__name__}: {str(exc).splitlines()[0]}"
 
 
 def load_checkpoint(source, variant: str | DCVSMNetConfig | None = None,
@@ -183,6 +247,10 @@ def load_checkpoint(source, variant: str | DCVSMNetConfig | None = None,
     data = _read(source)
     if not isinstance(data.get("model"), dict):
         raise ValueError("not a DCVSMNet checkpoint: expected a dict with a 'model' state dict")
+    odd_keys = [k for k in data["model"] if not isinstance(k, str)]
+    if odd_keys:
+        raise ValueError("not a DCVSMNet checkpoint: its 'model' entry has keys that are not parameter names "
+                         f"({', '.join(map(repr, odd_keys[:5]))})")
     odd = sorted(k for k, v in data["model"].items() if not isinstance(v, torch.Tensor))
     if odd:
         raise ValueError("not a DCVSMNet checkpoint: its 'model' entry holds non-tensors "
@@ -191,6 +259,9 @@ def load_checkpoint(source, variant: str | DCVSMNetConfig | None = None,
     wanted = None if variant is None else get_variant(variant)
 
     if data.get("format") == FORMAT:
+        if data.get("version") != VERSION:
+            raise ValueError(f"checkpoint is of format version {data.get('version')!r}; this dcvsmnet reads "
+                             f"version {VERSION}")
         try:
             held = DCVSMNetConfig.from_dict(data["config"])
         except (KeyError, TypeError, ValueError) as exc:
@@ -202,11 +273,15 @@ def load_checkpoint(source, variant: str | DCVSMNetConfig | None = None,
     else:  # the authors' format
         if wanted is None:
             found = authors_variants(state_dict)
-            if len(found) != 1:
+            if len(found) > 1:
+                raise ValueError(f"cannot tell the variant of this authors' checkpoint: it fits {' and '.join(found)} "
+                                 "alike; name one (variant=..., or dcvsm's --cost-volumes)")
+            if not found:
+                closest = min(AUTHORS_PAIRS, key=lambda name: _distance(state_dict, VARIANTS[name]))
                 raise ValueError(
-                    "cannot tell the variant of this authors' checkpoint: it matches "
-                    f"{found or 'none of ' + str(list(AUTHORS_PAIRS))}; pass variant=..."
-                )
+                    "checkpoint fits none of the authors' variants (nor is it one of ours); the closest is "
+                    f"{closest!r}: {_differences(authors_to_ours(state_dict, VARIANTS[closest]), VARIANTS[closest])} "
+                    "(keys as this library names them)")
             wanted = VARIANTS[found[0]]
         config = dataclasses.replace(wanted, max_disp=192)  # the authors' code fixes it
         state_dict = authors_to_ours(state_dict, config)

@@ -176,7 +176,7 @@ def export_onnx(model: DCVSMNet, path, height: int, width: int, *, batch: int = 
                 opset: int = DEFAULT_OPSET) -> pathlib.Path:
     """Writes `model` as an ONNX file for inputs of one fixed size.
 
-    model: a DCVSMNet (any variant, device, dtype, mode; it is copied, not changed); path: the .onnx
+    model: a DCVSMNet (any variant, device, dtype, mode, or torch.compile'd; it is copied, not changed); path: the .onnx
     file (its folder must exist; an existing file is replaced atomically, and only on success);
     height, width: positive multiples of 32; batch: the fixed batch size; opset: the ai.onnx opset,
     18 up to the newest that the installed onnx knows.
@@ -185,6 +185,7 @@ def export_onnx(model: DCVSMNet, path, height: int, width: int, *, batch: int = 
     (full check, with shape inference) before it is written. Returns the path.
     Raises ValueError for bad arguments, `OnnxUnavailableError` without onnx / onnxscript.
     """
+    model = getattr(model, "_orig_mod", model)  # torch.compile's wrapper, as save_checkpoint takes it
     if not isinstance(model, DCVSMNet):
         raise ValueError(f"model must be a DCVSMNet, got {type(model).__name__}")
     path = _check_path(path)

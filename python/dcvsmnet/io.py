@@ -30,6 +30,9 @@ def atomic_output(path, mode: str = "wb"):
     path = pathlib.Path(path)
     if path.is_dir():  # else os.replace fails at the end, naming the temporary file
         raise IsADirectoryError(f"{path}: is a folder, not a file to write")
+    parent = next((p for p in path.parents if p.exists()), None)  # the nearest one there is
+    if parent is not None and not parent.is_dir():  # else mkdir says "File exists"
+        raise NotADirectoryError(f"{path}: {parent} is a file, not a folder")
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
