@@ -273,6 +273,18 @@ def test_forward_rejects_bad_images(left_shape, right_shape, match):
         model(torch.zeros(left_shape), torch.zeros(right_shape))
 
 
+@pytest.mark.parametrize("left, right, match", [
+    (torch.zeros(1, 3, 64, 128, dtype=torch.uint8), torch.zeros(1, 3, 64, 128, dtype=torch.uint8),
+     "left must be a floating tensor of normalised images, got torch.uint8 .*predict"),
+    (torch.zeros(1, 3, 64, 128), torch.zeros(1, 3, 64, 128, dtype=torch.float64), "share dtype and device"),
+    (torch.zeros(1, 3, 64, 128), torch.zeros(1, 3, 64, 128, device="meta"), "share dtype and device"),
+    (torch.zeros(1, 3, 0, 64), torch.zeros(1, 3, 0, 64), "positive multiples of 32, got 0x64"),
+])
+def test_forward_rejects_images_of_the_wrong_kind(left, right, match):
+    with pytest.raises(ValueError, match=match):
+        DCVSMNet(ops="reference").eval()(left, right)
+
+
 @pytest.mark.parametrize(
     "kwargs, match",
     [
@@ -284,11 +296,25 @@ def test_forward_rejects_bad_images(left_shape, right_shape, match):
         (dict(max_disp=100), "max_disp.*multiple of 32"),
         (dict(max_disp=0), "max_disp"),
         (dict(ops="cuda"), "ops must be one of"),
+        (dict(cost_volumes=("gwc", "gwc")), "two different volumes"),
+        (dict(cost_volumes=None), "cost_volumes must be a name or a tuple / list of names, got None"),
+        (dict(cost_volumes=[["gwc"]]), "cost_volumes must be a name or a tuple / list of names"),
+        (dict(cost_volumes={"gwc": 1}), "cost_volumes must be a name or a tuple / list of names"),
+        (dict(max_disp=192.0), "max_disp must be an int, got float 192.0"),
     ],
 )
 def test_constructor_rejects_bad_arguments(kwargs, match):
     with pytest.raises(ValueError, match=match):
         DCVSMNet(**{"ops": "reference", **kwargs})
+
+
+def test_config_errors_point_the_way():
+    with pytest.raises(TypeError, match="DCVSMNet.from_config"):
+        DCVSMNet(dcvsmnet.VARIANTS["baseline"])
+    config = dcvsmnet.VARIANTS["baseline"].to_dict()
+    with pytest.raises(ValueError, match=r"unknown config entries \['name'\]"):
+        dcvsmnet.DCVSMNetConfig.from_dict({**config, "name": "x"})
+    assert dcvsmnet.DCVSMNetConfig.from_dict(config) == dcvsmnet.VARIANTS["baseline"]
 
 
 def test_unknown_variant_name():

@@ -88,9 +88,21 @@ def test_loss_without_valid_pixels_is_zero_with_a_graph():
     assert full.grad is not None and torch.all(full.grad == 0)
 
 
+def test_loss_without_valid_pixels_stays_zero_beside_a_nan():
+    full = torch.ones(1, 4, 4)
+    full[0, 1, 2] = float("nan")
+    full.requires_grad_()
+    loss = disparity_loss(full, torch.ones(1, 1, 1), torch.zeros(1, 4, 4))
+    assert loss.item() == 0.0
+    loss.backward()
+    assert torch.all(full.grad == 0)
+
+
 def test_loss_rejects_mismatched_shapes():
     with pytest.raises(ValueError, match="quarter"):
         disparity_loss(torch.ones(1, 8, 8), torch.ones(1, 4, 4), torch.ones(1, 8, 8))
+    with pytest.raises(ValueError, match="max_disp must be a positive number, got -5"):
+        disparity_loss(torch.ones(1, 8, 8), torch.ones(1, 2, 2), torch.ones(1, 8, 8), max_disp=-5)
 
 
 def test_quarter_ground_truth_is_cv2_nearest_resize():
@@ -124,6 +136,13 @@ def test_metrics_skip_images_without_valid_pixels():
     est = torch.tensor([[[11.0, 13.0]], [[50.0, 50.0]]])
     assert end_point_error(est, gt, valid_mask(gt)).item() == pytest.approx(2.0)
     assert torch.isnan(end_point_error(est, torch.zeros_like(gt), valid_mask(torch.zeros_like(gt))))
+
+
+def test_metrics_keep_float64():
+    gt = torch.tensor([[[10.0, 30.0, 70.0]]], dtype=torch.float64)
+    est = gt + torch.tensor([1e-9, 2e-9, 1 / 3], dtype=torch.float64)
+    epe = end_point_error(est, gt, valid_mask(gt))
+    assert epe.dtype == torch.float64 and epe.item() == pytest.approx((1e-9 + 2e-9 + 1 / 3) / 3, rel=1e-12)
 
 
 def test_metrics_reject_bad_arguments():

@@ -22,7 +22,8 @@ class Conv3d(nn.Conv3d):
     them ~10x faster, and the large ones ~2x faster on channels-last input (the layout then stays
     channels-last downstream). But it sums in another order: results move by float32 rounding,
     which through the top-k choice can shift single pixels, so this is opt-in
-    (`DCVSMNet.use_onednn`); by default the network reproduces the authors' numbers bit for bit.
+    (`DCVSMNet.use_onednn`); by default the convolutions are the authors' (with ops="reference", their
+    numbers bit for bit on an AVX512 CPU; the fused ops differ from theirs by float32 rounding).
     """
 
     onednn = False

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, fields
 
 from .cost_volumes import COST_VOLUMES
 
@@ -30,13 +30,20 @@ class DCVSMNetConfig:
     coupling_scales: int | None = None
 
     def __post_init__(self) -> None:
-        volumes = (self.cost_volumes,) if isinstance(self.cost_volumes, str) else tuple(self.cost_volumes)
+        volumes = self.cost_volumes
+        if isinstance(volumes, str):
+            volumes = (volumes,)
+        if not isinstance(volumes, (tuple, list)) or not all(isinstance(v, str) for v in volumes):
+            raise ValueError(f"cost_volumes must be a name or a tuple / list of names, got {self.cost_volumes!r}")
+        volumes = tuple(volumes)
         object.__setattr__(self, "cost_volumes", volumes)
         unknown = [v for v in volumes if v not in COST_VOLUMES]
         if unknown or len(volumes) not in (1, 2):
             raise ValueError(
                 f"cost_volumes must name one or two of {list(COST_VOLUMES)}, got {list(volumes)}"
             )
+        if len(set(volumes)) != len(volumes):  # the paper pairs two different volumes (Sec. 4.3)
+            raise ValueError(f"cost_volumes must name two different volumes, got {list(volumes)}")
         if self.coupling_scales is None:
             object.__setattr__(self, "coupling_scales", MAX_COUPLING_SCALES if len(volumes) == 2 else 0)
         limit = MAX_COUPLING_SCALES if len(volumes) == 2 else 0
@@ -46,8 +53,9 @@ class DCVSMNetConfig:
                 f"coupling_scales must be an int in 0..{limit} for {len(volumes)} cost volume(s), "
                 f"got {self.coupling_scales!r}"
             )
-        if isinstance(self.max_disp, bool) or not isinstance(self.max_disp, int) \
-                or self.max_disp <= 0 or self.max_disp % DISPARITY_STRIDE:
+        if isinstance(self.max_disp, bool) or not isinstance(self.max_disp, int):
+            raise ValueError(f"max_disp must be an int, got {type(self.max_disp).__name__} {self.max_disp!r}")
+        if self.max_disp <= 0 or self.max_disp % DISPARITY_STRIDE:
             raise ValueError(f"max_disp must be a positive multiple of {DISPARITY_STRIDE}, got {self.max_disp!r}")
 
     @property
@@ -66,6 +74,11 @@ class DCVSMNetConfig:
 
     @classmethod
     def from_dict(cls, data: dict) -> "DCVSMNetConfig":
+        if not isinstance(data, dict):
+            raise ValueError(f"a config is a dict, got {type(data).__name__}")
+        unknown = sorted(set(data) - {f.name for f in fields(cls)}, key=str)
+        if unknown:
+            raise ValueError(f"unknown config entries {unknown}; a config has {[f.name for f in fields(cls)]}")
         return cls(**data)
 
 

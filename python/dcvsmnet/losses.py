@@ -19,9 +19,10 @@ def quarter_ground_truth(gt: torch.Tensor) -> torch.Tensor:
 
 
 def _smooth_l1(est: torch.Tensor, gt: torch.Tensor, mask: torch.Tensor, scale: float | None) -> torch.Tensor:
-    """The mean over mask (scale None), else the sum times scale; 0 with a graph where mask is empty."""
+    """The mean over mask (scale None), else the sum times scale; 0 with a graph where mask is empty
+    (nan_to_num: a NaN estimate outside the mask must not make that 0 a NaN)."""
     if not mask.any():
-        return est.sum() * 0
+        return est.nan_to_num().sum() * 0
     if scale is None:
         return F.smooth_l1_loss(est[mask], gt[mask])
     return F.smooth_l1_loss(est[mask], gt[mask], reduction="sum") * scale
@@ -41,6 +42,8 @@ def disparity_loss(full: torch.Tensor, quarter: torch.Tensor, gt: torch.Tensor,
     each process would weigh its pixels by its own count, which differ where ground truth is sparse
     (KITTI).
     """
+    if isinstance(max_disp, bool) or not isinstance(max_disp, (int, float)) or not max_disp > 0:
+        raise ValueError(f"max_disp must be a positive number, got {max_disp!r}")
     if gt_quarter is None:
         gt_quarter = quarter_ground_truth(gt)
     for name, est, ref in (("full", full, gt), ("quarter", quarter, gt_quarter)):

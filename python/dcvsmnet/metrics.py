@@ -1,8 +1,11 @@
-"""Evaluation metrics, as the authors compute them: per image over its valid pixels, then the
-mean over the images of the batch. Rates are fractions (0..1), not percent.
+"""Evaluation metrics, per image over its valid pixels as the authors compute them, then the mean
+over the images of the batch. Rates are fractions (0..1), not percent.
 
 est, gt: Tensor[B, H, W] (or [H, W]); mask: bool Tensor of the same shape, usually `valid_mask(gt)`.
-Images whose mask is empty are left out of the mean; NaN if all are.
+Images whose mask is empty are left out of the mean; NaN if all are (the authors' scripts return 0).
+Their scripts also leave out images with under 10 % of their valid pixels in range: that is a rule of
+the evaluation protocol, applied by `dcvsmnet.evaluate`, not here. Results are float32, or float64 for
+float64 inputs.
 """
 
 from __future__ import annotations
@@ -24,8 +27,9 @@ def _per_image_mean(est, gt, mask, error_fn) -> torch.Tensor:
         raise ValueError(f"mask must be a bool tensor, got {mask.dtype}")
     if est.dim() == 2:
         est, gt, mask = est[None], gt[None], mask[None]
-    values = [error_fn(e[m], g[m]).float().mean() for e, g, m in zip(est, gt, mask) if m.any()]
-    return torch.stack(values).mean() if values else est.new_tensor(float("nan"))
+    dtype = torch.promote_types(est.dtype, torch.float32)
+    values = [error_fn(e[m], g[m]).to(dtype).mean() for e, g, m in zip(est, gt, mask) if m.any()]
+    return torch.stack(values).mean() if values else est.new_tensor(float("nan"), dtype=dtype)
 
 
 def end_point_error(est, gt, mask) -> torch.Tensor:

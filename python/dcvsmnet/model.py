@@ -22,14 +22,18 @@ class DCVSMNet(nn.Module):
     `DCVSMNet.from_config(VARIANTS[name])` builds a named variant. `ops` picks the implementation of
     the fused ops ("ext" or "reference"); it changes speed, not the network.
 
-    forward(left, right): normalised images Tensor[B, 3, H, W], H and W multiples of 32 ->
-      eval: disparity Tensor[B, H, W]; train: (full Tensor[B, H, W], quarter Tensor[B, H/4, W/4]),
-      both in full-resolution pixels. `dcvsmnet.predict` pads and normalises arbitrary images.
+    forward(left, right): normalised images, floating Tensor[B, 3, H, W] of one dtype and device, H and
+      W positive multiples of 32 -> eval: disparity Tensor[B, H, W]; train: (full Tensor[B, H, W],
+      quarter Tensor[B, H/4, W/4]), both in full-resolution pixels. Values are not checked (that would
+      cost a device sync): a NaN or inf pixel makes the whole disparity NaN. `dcvsmnet.predict` pads,
+      normalises and checks arbitrary images.
     """
 
     def __init__(self, cost_volumes=("gwc", "norm_correlation"), max_disp: int = 192,
                  coupling_scales: int | None = None, ops: str | OpSet = "ext") -> None:
         super().__init__()
+        if isinstance(cost_volumes, DCVSMNetConfig):
+            raise TypeError("DCVSMNet takes the config's fields; build from a config with DCVSMNet.from_config")
         self.config = DCVSMNetConfig(cost_volumes, max_disp, coupling_scales)
         self.ops = get_ops(ops)
         self.features = FeatureExtractor()
@@ -116,11 +120,17 @@ def _check_images(left: torch.Tensor, right: torch.Tensor) -> None:
         if not isinstance(image, torch.Tensor) or image.dim() != 4 or image.shape[1] != 3:
             shape = tuple(image.shape) if isinstance(image, torch.Tensor) else type(image).__name__
             raise ValueError(f"{name} must be a Tensor[B, 3, H, W], got {shape}")
+        if not image.is_floating_point():
+            raise ValueError(f"{name} must be a floating tensor of normalised images, got {image.dtype} "
+                             "(dcvsmnet.predict takes uint8 images)")
     if left.shape != right.shape:
         raise ValueError(f"left and right must have the same shape, got {tuple(left.shape)} and {tuple(right.shape)}")
+    if left.dtype != right.dtype or left.device != right.device:
+        raise ValueError(f"left and right must share dtype and device, got {left.dtype} on {left.device} "
+                         f"and {right.dtype} on {right.device}")
     h, w = left.shape[-2:]
-    if h % INPUT_STRIDE or w % INPUT_STRIDE:
+    if h == 0 or w == 0 or h % INPUT_STRIDE or w % INPUT_STRIDE:
         raise ValueError(
-            f"image height and width must be multiples of {INPUT_STRIDE}, got {h}x{w} "
+            f"image height and width must be positive multiples of {INPUT_STRIDE}, got {h}x{w} "
             "(dcvsmnet.predict pads any size)"
         )
