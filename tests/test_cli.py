@@ -119,10 +119,11 @@ def test_infer_folders_matched_by_name_in_batches(tmp_path, capsys):
         for side in ("left", "right"):
             (tmp_path / side).mkdir(exist_ok=True)
             cv2.imwrite(str(tmp_path / side / f"{i:03d}.png"), image)
-    cv2.imwrite(str(tmp_path / "left" / "only_left.png"), image)  # no partner: skipped
+    cv2.imwrite(str(tmp_path / "left" / "only_left.png"), image)  # no partner: skipped, and said
     code, _, err = run(["infer", str(tmp_path / "left"), str(tmp_path / "right"), "-o", str(tmp_path / "out"),
                         "--format", "npy", "--batch-size", "2"] + FAST, capsys)
     assert code == 0, err
+    assert "1 left image(s) without a namesake on the other side, left out (first: only_left.png)" in err
     assert sorted(p.name for p in (tmp_path / "out").iterdir()) == ["000.npy", "001.npy", "002.npy"]
 
 
@@ -148,6 +149,13 @@ def user_errors(tmp_path):
     broken = dict(state["checkpoint"]["model"])
     broken.pop(next(k for k in broken if "hourglass_2" in k))
     torch.save({"model": broken}, tmp_path / "broken.ckpt")
+    wide, wide_right = write_pair(tmp_path / "wide", width=320)
+    for side in ("L", "R"):
+        for name in ("a", "b"):
+            write_pair(tmp_path / side / name)
+            (tmp_path / side / name / "left.png").rename(tmp_path / side / f"{name}.png")
+    (tmp_path / "SL").mkdir()
+    (tmp_path / "SL" / "a.png").symlink_to("/nonexistent/a.png")
     out = str(tmp_path / "o.pfm")
     return [
         (["infer", str(tmp_path / "nope.png"), str(right), "-o", out], "nope.png: no such file"),
@@ -175,8 +183,25 @@ def user_errors(tmp_path):
          + FAST, "gives 2964x1988 but"),
         (["infer", str(good), str(right), "-o", out, "--calib", str(calib(tmp_path, "inf", ndisp="inf"))],
          "ndisp=inf is not a whole number"),
-        (["infer", str(good), str(right), "-o", str(tmp_path / "o.png"), "--max-disp", "288"],
+        (["infer", str(wide), str(wide_right), "-o", str(tmp_path / "o.png"), "--max-disp", "288"],
          "holds disparities up to 255.996 px"),
+        (["infer", str(good), str(right), "-o", out, "--max-disp", "128"],
+         "--max-disp 128 exceeds the image width (96 px, 96 padded)"),
+        (["infer", str(good), str(right), "-o", str(tmp_path / "same.png"), "--color", str(tmp_path / "same.png")]
+         + FAST, "same.png: named as two outputs (-o and --color)"),
+        (["infer", str(good), str(right), "-o", str(tmp_path / "o.npy"), "--color", str(good), "--overwrite"] + FAST,
+         "left.png: is an input image"),
+        (["infer", str(tmp_path / "L"), str(tmp_path / "R"), "-o", str(tmp_path / "L"), "--format", "png",
+          "--overwrite"] + FAST, "a.png: is an input image"),
+        (["infer", str(tmp_path / "L"), str(tmp_path / "R"), "-o", str(tmp_path / "d.pfm")] + FAST,
+         "d.pfm: 2 pairs need an output folder, not a .pfm file"),
+        (["infer", str(good), str(right), "-o", out, "--format", "png"] + FAST, "--format is the file type in an output folder"),
+        (["infer", str(tmp_path / "SL"), str(tmp_path / "R"), "-o", str(tmp_path / "o")] + FAST,
+         "a.png: a link to /nonexistent/a.png, which does not exist"),
+        (["infer", str(good), str(right), "-o", out, "--cost-volumes", "norm_correlation,gwc"] + FAST,
+         "the shipped weights are gwc,norm_correlation (upper, lower branch), in that order"),
+        (["infer", str(good), str(right), "-o", out, "--checkpoint", str(tmp_path / "nope.pt")],
+         "--checkpoint " + str(tmp_path / "nope.pt") + ": no such file"),
     ]
 
 
@@ -195,6 +220,57 @@ def test_user_errors_exit_2_with_one_line(tmp_path, capsys):
         lines = err.strip().splitlines()
         assert lines[-1].startswith("dcvsm: error: ") and message in lines[-1], (argv, err)
         assert "Traceback" not in err
+
+
+def test_a_failed_pair_is_named_and_the_outputs_before_it_kept(tmp_path, capsys, monkeypatch):
+    import cv2
+
+    for side in ("L", "R"):
+        (tmp_path / side).mkdir()
+        for i in range(3):
+            cv2.imwrite(str(tmp_path / side / f"{i:03d}.png"), np.full((64, 96, 3), 40 * i, np.uint8))
+    write = io.write_disparity
+    calls = []
+
+    def disk_full_at_the_second(path, disparity):
+        calls.append(path)
+        if len(calls) == 2:
+            raise OSError(28, "No space left on device")
+        write(path, disparity)
+
+    monkeypatch.setattr(io, "write_disparity", disk_full_at_the_second)
+    code, _, err = run(["infer", str(tmp_path / "L"), str(tmp_path / "R"), "-o", str(tmp_path / "out")] + FAST,
+                       capsys)
+    assert code == 2 and "stopped at pair 001.png (2 of 3); 1 outputs written" in err, err
+    assert err.strip().splitlines()[-1] == "dcvsm: error: [Errno 28] No space left on device"
+    assert sorted(p.name for p in (tmp_path / "out").iterdir()) == ["000.pfm"]
+
+
+def test_out_of_memory_is_one_line(tmp_path, capsys, monkeypatch):
+    import dcvsmnet.cli
+
+    left, right = write_pair(tmp_path / "l")
+
+    def no_memory(*args, **kwargs):
+        raise RuntimeError("DefaultCPUAllocator: can't allocate memory: you tried to allocate 19200000000 bytes.")
+
+    monkeypatch.setattr(dcvsmnet.cli, "predict", no_memory)
+    code, _, err = run(["infer", str(left), str(right), "-o", str(tmp_path / "o.pfm")] + FAST, capsys)
+    assert code == 1 and "Traceback" not in err
+    assert err.strip().splitlines()[-1].startswith("dcvsm: error: out of memory (DefaultCPUAllocator")
+
+
+def test_demo_without_scikit_image_says_how_to_install(tmp_path, capsys, monkeypatch):
+    monkeypatch.setitem(sys.modules, "skimage.data", None)  # import fails
+    code, _, err = run(["demo", "-o", str(tmp_path)], capsys)
+    assert code == 2 and "pip install scikit-image" in err, err
+
+
+def test_an_output_folder_may_have_a_suffix(tmp_path, capsys):
+    left, right = write_pair(tmp_path / "l")
+    code, _, err = run(["infer", str(left), str(right), "-o", str(tmp_path / "results.v2") + "/"] + FAST, capsys)
+    assert code == 0, err
+    assert [p.name for p in (tmp_path / "results.v2").iterdir()] == ["left.pfm"]
 
 
 def test_pairs_that_would_write_one_file_are_refused(tmp_path, capsys):
@@ -246,6 +322,7 @@ def test_export_writes_an_onnx_file_that_onnxruntime_runs(tmp_path, capsys):
 
 @pytest.mark.parametrize("argv, message", [
     (["export", "--onnx", "x.onnx", "--height", "100", "--width", "128"], "--height must be a positive multiple of 32"),
+    (["export", "--onnx", "x.onnx", "--height", "64", "--width", "128", "--batch", "0"], "--batch must be >= 1, got 0"),
     (["train", "--dataset", "procedural", "--output-dir", "run", "--device", "gpu"], "--device must be cpu or cuda"),
     (["bench", "--device", "tpu"], "--device must be cpu or cuda"),
     (["train", "--dataset", "sceneflow", "--output-dir", "run"], "needs a root"),

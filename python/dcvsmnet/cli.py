@@ -76,6 +76,13 @@ def load_model(args) -> DCVSMNet:
     # --max-disp is the range searched, whatever the weights (they do not depend on it).
     config = DCVSMNetConfig(cost_volumes(args), DCVSMNetConfig().max_disp if args.max_disp is None else args.max_disp)
     args.weights = args.checkpoint or "the shipped weights (trained on procedural scenes only)"
+    shipped = DCVSMNetConfig().cost_volumes
+    if not args.checkpoint and config.cost_volumes != shipped and set(config.cost_volumes) == set(shipped):
+        # The order matters (upper, lower branch): the swapped pair is another network, with no weights.
+        raise UsageError(f"--cost-volumes {','.join(config.cost_volumes)}: the shipped weights are "
+                         f"{','.join(shipped)} (upper, lower branch), in that order")
+    if args.checkpoint and not pathlib.Path(args.checkpoint).exists():
+        raise UsageError(f"--checkpoint {args.checkpoint}: no such file")
     if args.checkpoint:
         model = load_checkpoint(args.checkpoint, variant=config if args.cost_volumes else None, max_disp=args.max_disp)
     elif has_pretrained() and config.cost_volumes == DCVSMNetConfig().cost_volumes:
@@ -139,16 +146,46 @@ def check_writable(path: pathlib.Path, overwrite: bool) -> None:
         raise UsageError(f"{path}: {parent} is a file, not a folder")
 
 
+def check_distinct(outputs: list[pathlib.Path], pairs: list[tuple[pathlib.Path, pathlib.Path]]) -> None:
+    """Refuses, before any work, two outputs of one path (-o and --color) and an output onto an input
+    image (--overwrite is for earlier outputs)."""
+    inputs = {p.resolve() for pair in pairs for p in pair}
+    seen = set()
+    for output in outputs:
+        where = output.resolve()  # through links and "..": the file that would be written
+        if where in inputs:
+            raise UsageError(f"{output}: is an input image; write the outputs elsewhere")
+        if where in seen:
+            raise UsageError(f"{output}: named as two outputs (-o and --color)")
+        seen.add(where)
+
+
+def check_max_disp(args, widths) -> None:
+    """An explicit --max-disp above the widest image (padded to the network's stride of 32) searches
+    disparities that cannot occur, at a cost that grows with it: refused."""
+    if args.max_disp is None:
+        return
+    DCVSMNetConfig(max_disp=args.max_disp)  # a multiple of 32 first
+    widest = -(-max(widths) // 32) * 32
+    if args.max_disp > widest:
+        raise UsageError(f"--max-disp {args.max_disp} exceeds the image width ({max(widths)} px, {widest} padded): "
+                         "no disparity can be that large")
+
+
 # ---- demo --------------------------------------------------------------------------------------------
 
 def demo(args) -> int:
     """The Middlebury Motorcycle pair that scikit-image ships: prediction, metrics, one picture."""
     import cv2
-    from skimage.data import stereo_motorcycle
+    try:
+        from skimage.data import stereo_motorcycle
+    except ImportError:
+        raise UsageError("the demo's stereo pair comes with scikit-image: pip install scikit-image") from None
 
     out = pathlib.Path(args.output) / "dcvsm_demo.png"
     check_writable(out, args.overwrite)
     left, right, gt = stereo_motorcycle()
+    check_max_disp(args, [left.shape[1]])
     model = build_model(args)
     start = time.perf_counter()
     disparity = predict(model, left, right)
@@ -187,13 +224,22 @@ def find_pairs(left: str, right: str) -> list[tuple[pathlib.Path, pathlib.Path]]
 
     def listing(spec: str, path: pathlib.Path) -> dict[str, pathlib.Path]:
         files = sorted(path.iterdir()) if path.is_dir() else [pathlib.Path(f) for f in sorted(glob.glob(spec))]
-        return {f.name: f for f in files if f.is_file() and f.suffix.lower() in IMAGE_SUFFIXES}
+        images = [f for f in files if f.suffix.lower() in IMAGE_SUFFIXES]
+        broken = next((f for f in images if f.is_symlink() and not f.exists()), None)
+        if broken is not None:
+            raise UsageError(f"{broken}: a link to {os.readlink(broken)}, which does not exist")
+        return {f.name: f for f in images if f.is_file()}
 
     lefts, rights = listing(left, lp), listing(right, rp)
     pairs = [(lefts[name], rights[name]) for name in sorted(lefts.keys() & rights.keys())]
     if not pairs:
         raise UsageError(f"no pairs: no image name is in both {left} ({len(lefts)} images) and {right} "
                          f"({len(rights)} images)")
+    for side, these, other in (("left", lefts, rights), ("right", rights, lefts)):
+        alone = sorted(these.keys() - other.keys())
+        if alone:
+            print(f"dcvsm: {len(alone)} {side} image(s) without a namesake on the other side, left out "
+                  f"(first: {alone[0]})", file=sys.stderr)
     return pairs
 
 
@@ -218,9 +264,14 @@ def infer(args) -> int:
     pairs = find_pairs(args.left, args.right)
     geometry = stereo_geometry(args)
     output = pathlib.Path(args.output)
-    many = len(pairs) > 1 or output.is_dir() or not output.suffix
+    names_folder = args.output.endswith(("/", os.sep))  # "results.v2/" is a folder, whatever its suffix
+    many = len(pairs) > 1 or output.is_dir() or not output.suffix or names_folder
+    if many and not names_folder and not output.is_dir() and output.suffix.lower() in io.DISPARITY_WRITERS:
+        raise UsageError(f"{output}: {len(pairs)} pairs need an output folder, not a {output.suffix} file")
+    if not many and args.format is not None:
+        raise UsageError(f"--format is the file type in an output folder; {output} names the file (and type)")
     if many:
-        targets = [output / f"{lp.stem}.{args.format}" for lp, _ in pairs]
+        targets = [output / f"{lp.stem}.{args.format or 'pfm'}" for lp, _ in pairs]
         clashes = sorted({t.name for t in targets if targets.count(t) > 1})
         if clashes:
             raise UsageError(f"pairs of the same name but another suffix would both write {output / clashes[0]}: "
@@ -242,12 +293,8 @@ def infer(args) -> int:
         targets_and_picture = targets
     for target in targets_and_picture:
         check_writable(target, args.overwrite)
+    check_distinct(targets_and_picture, pairs)
 
-    model = build_model(args)
-    max_disp = getattr(getattr(model, "config", None), "max_disp", 0)
-    if targets[0].suffix.lower() == ".png" and max_disp > io.KITTI_MAX_DISPARITY:
-        raise UsageError(f"--max-disp {max_disp}: a KITTI 16-bit .png holds disparities up to "
-                         f"{io.KITTI_MAX_DISPARITY:.3f} px; write .pfm or .npy")
     calib = read_calib(args.calib) if args.calib else None
     images = []
     for lp, rp in pairs:
@@ -257,16 +304,30 @@ def infer(args) -> int:
         if calib is not None:  # its focal length is in pixels of that resolution
             check_calib_size(calib, args.calib, left, lp)
         images.append((left, right))
-    progress = _progress(len(pairs))
-    for start in range(0, len(pairs), args.batch_size):
-        batch = images[start:start + args.batch_size]
-        if len({im[0].shape for im in batch}) == 1:  # one size: one batched call
-            disparities = list(predict(model, np.stack([l for l, _ in batch]), np.stack([r for _, r in batch])))
-        else:
-            disparities = [predict(model, l, r) for l, r in batch]
-        for target, disparity in zip(targets[start:start + args.batch_size], disparities):
-            io.write_disparity(target, disparity if geometry is None else disparity_to_depth(disparity, geometry))
-            progress(target)
+    check_max_disp(args, [left.shape[1] for left, _ in images])
+    model = build_model(args)
+    max_disp = getattr(getattr(model, "config", None), "max_disp", 0)
+    if targets[0].suffix.lower() == ".png" and max_disp > io.KITTI_MAX_DISPARITY:
+        raise UsageError(f"--max-disp {max_disp}: a KITTI 16-bit .png holds disparities up to "
+                         f"{io.KITTI_MAX_DISPARITY:.3f} px; write .pfm or .npy")
+    progress, written = _progress(len(pairs)), 0
+    try:
+        for start in range(0, len(pairs), args.batch_size):
+            batch = images[start:start + args.batch_size]
+            if len({im[0].shape for im in batch}) == 1:  # one size: one batched call
+                disparities = list(predict(model, np.stack([l for l, _ in batch]), np.stack([r for _, r in batch])))
+            else:
+                disparities = [predict(model, l, r) for l, r in batch]
+            for disparity in disparities:
+                target = targets[written]
+                io.write_disparity(target, disparity if geometry is None else disparity_to_depth(disparity, geometry))
+                written += 1
+                progress(target)
+    except (ValueError, OSError, RuntimeError):  # main prints the error: say where the run stopped
+        if len(pairs) > 1:
+            print(f"dcvsm: stopped at pair {pairs[written][0].name} ({written + 1} of {len(pairs)}); "
+                  f"{written} outputs written", file=sys.stderr)
+        raise
     if args.color:
         write_png(args.color, colorize(disparities[0], float(np.nanmax(disparities[0]))))
     return 0
@@ -426,6 +487,8 @@ def export_command(args) -> int:
 
     require_onnx()  # before the model is built: say how to install it and stop
     require_input_size(args, "the exported graph does no padding")
+    if args.batch < 1:
+        raise UsageError(f"--batch must be >= 1, got {args.batch}")
     output = pathlib.Path(args.onnx)
     check_writable(output, args.overwrite)
     model = build_model(args)
@@ -535,7 +598,7 @@ def make_parser() -> argparse.ArgumentParser:
     p.add_argument("right", help="right image, folder or glob (matched to the left by file name)")
     p.add_argument("-o", "--output", required=True,
                    help="output file (.pfm, .png = KITTI 16-bit x256, .npy), or a folder for many pairs")
-    p.add_argument("--format", default="pfm", choices=["pfm", "png", "npy"], help="file type in a folder")
+    p.add_argument("--format", choices=["pfm", "png", "npy"], help="file type in an output folder (default pfm)")
     p.add_argument("--color", help="also write a colourised PNG of the disparity (one pair)")
     p.add_argument("--batch-size", type=int, default=1)
     p.add_argument("--overwrite", action="store_true")
@@ -615,6 +678,13 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("dcvsm: interrupted", file=sys.stderr)
         return 130
+    except (RuntimeError, MemoryError) as error:
+        text = str(error)
+        if not isinstance(error, (MemoryError, torch.OutOfMemoryError)) and "can't allocate memory" not in text:
+            raise  # anything else is a bug: its traceback helps
+        print(f"dcvsm: error: out of memory ({text.splitlines()[0] if text else type(error).__name__}); "
+              "try smaller images, a smaller --max-disp or --batch-size", file=sys.stderr)
+        return 1
 
 
 if __name__ == "__main__":
