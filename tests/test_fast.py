@@ -509,7 +509,9 @@ def test_optimize_rejects_other_modules(small_model):
 
 @pytest.mark.parametrize("left, right, match", [
     (torch.zeros(1, 3, 32, 64, dtype=torch.uint8), torch.zeros(1, 3, 32, 64, dtype=torch.uint8), "floating"),
-    (torch.zeros(1, 3, 32, 64), torch.zeros(1, 3, 32, 64, device="meta"), "right must be on the model's device cpu"),
+    (torch.zeros(1, 3, 32, 64), torch.zeros(1, 3, 32, 64, device="meta"), "share dtype and device"),
+    (torch.zeros(1, 3, 32, 64, device="meta"), torch.zeros(1, 3, 32, 64, device="meta"),
+     "the images must be on the model's device cpu, got meta"),
     (torch.zeros(1, 3, 32, 48), torch.zeros(1, 3, 32, 48), "multiples of 32"),
     (torch.zeros(1, 3, 32, 64), torch.zeros(1, 3, 32, 96), "same shape"),
 ])

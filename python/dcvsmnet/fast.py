@@ -578,13 +578,10 @@ class FastDCVSMNet(nn.Module):
         return [key[0] for key, graph in self._graphs.items() if graph is not None]
 
     def forward(self, left: torch.Tensor, right: torch.Tensor) -> torch.Tensor:
-        _check_images(left, right)
+        _check_images(left, right)  # shapes, floating, one dtype and device
         device = next(self.net.parameters()).device
-        for name, image in (("left", left), ("right", right)):
-            if image.device != device:
-                raise ValueError(f"{name} must be on the model's device {device}, got {image.device}")
-            if not image.is_floating_point():
-                raise ValueError(f"{name} must be a floating tensor of normalised images, got {image.dtype}")
+        if left.device != device:
+            raise ValueError(f"the images must be on the model's device {device}, got {left.device}")
         with torch.inference_mode():
             graph = self._graph(left, right)
             out = self._run(left, right) if graph is None else graph(left, right)
