@@ -130,8 +130,8 @@ def context_upsample(disparity: torch.Tensor, weights: torch.Tensor) -> torch.Te
     """
     _checks.check_upsample(disparity, weights)
     b, c, h, w = disparity.shape
-    if disparity.numel() == 0:  # unfold and reshape refuse empty tensors
-        return weights.new_zeros(b, 4 * h, 4 * w)
+    if disparity.numel() == 0:  # unfold and reshape refuse empty tensors; 0 * sums keep the graph
+        return weights.new_zeros(b, 4 * h, 4 * w) + 0 * (disparity.sum() + weights.sum())
     unfolded = F.unfold(disparity, 3, 1, 1).reshape(b, -1, h, w)
     unfolded = F.interpolate(unfolded, (h * 4, w * 4), mode="nearest").reshape(b, 9, h * 4, w * 4)
     return (unfolded * weights).sum(1)
@@ -162,8 +162,9 @@ def conv3x3_winograd(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor, 
     -> Tensor[B, K, H, W].
     """
     _checks.check_conv3x3(x, weight, bias, residual, negative_slope, dilation)
-    if x.numel() == 0 or weight.shape[0] == 0:  # conv2d refuses empty inputs and outputs
-        return x.new_zeros(x.shape[0], weight.shape[0], *x.shape[2:])
+    if 0 in x.shape[2:] or weight.shape[0] == 0:  # conv2d refuses empty images and outputs; 0 * sums keep the graph
+        anchor = x.sum() + weight.sum() + bias.sum() + (0 if residual is None else residual.sum())
+        return x.new_zeros(x.shape[0], weight.shape[0], *x.shape[2:]) + 0 * anchor
     # In x's dtype, as the fused op: under autocast conv2d would compute in 16 bits.
     with torch.autocast(x.device.type, enabled=False):
         y = F.conv2d(x, weight, None, 1, dilation, dilation)

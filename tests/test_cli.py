@@ -156,6 +156,8 @@ def user_errors(tmp_path):
             (tmp_path / side / name / "left.png").rename(tmp_path / side / f"{name}.png")
     (tmp_path / "SL").mkdir()
     (tmp_path / "SL" / "a.png").symlink_to("/nonexistent/a.png")
+    hard_link = tmp_path / "hard.png"
+    hard_link.hardlink_to(good)
     out = str(tmp_path / "o.pfm")
     return [
         (["infer", str(tmp_path / "nope.png"), str(right), "-o", out], "nope.png: no such file"),
@@ -185,8 +187,9 @@ def user_errors(tmp_path):
          "ndisp=inf is not a whole number"),
         (["infer", str(wide), str(wide_right), "-o", str(tmp_path / "o.png"), "--max-disp", "288"],
          "holds disparities up to 255.996 px"),
-        (["infer", str(good), str(right), "-o", out, "--max-disp", "128"],
-         "--max-disp 128 exceeds the image width (96 px, 96 padded)"),
+        (["infer", str(good), str(right), "-o", out, "--max-disp", "256"],  # up to the default 192 runs anywhere
+         "--max-disp 256 exceeds the image width (96 px, 96 padded)"),
+        (["infer", str(good), str(right), "-o", str(hard_link), "--overwrite"] + FAST, "hard.png: is an input image"),
         (["infer", str(good), str(right), "-o", str(tmp_path / "same.png"), "--color", str(tmp_path / "same.png")]
          + FAST, "same.png: named as two outputs (-o and --color)"),
         (["infer", str(good), str(right), "-o", str(tmp_path / "o.npy"), "--color", str(good), "--overwrite"] + FAST,
@@ -268,9 +271,31 @@ def test_demo_without_scikit_image_says_how_to_install(tmp_path, capsys, monkeyp
 
 def test_an_output_folder_may_have_a_suffix(tmp_path, capsys):
     left, right = write_pair(tmp_path / "l")
-    code, _, err = run(["infer", str(left), str(right), "-o", str(tmp_path / "results.v2") + "/"] + FAST, capsys)
+    code, _, err = run(["infer", str(left), str(right), "-o", str(tmp_path / "results.pfm") + "/"] + FAST, capsys)
     assert code == 0, err
-    assert [p.name for p in (tmp_path / "results.v2").iterdir()] == ["left.pfm"]
+    assert [p.name for p in (tmp_path / "results.pfm").iterdir()] == ["left.pfm"]
+    code, _, err = run(["infer", str(left), str(right), "-o", str(tmp_path / "c.npy"), "--format", "npy",
+                        "--max-disp", "192"], capsys)  # a --format that agrees; the default range on 96 px
+    assert code == 0 and (tmp_path / "c.npy").is_file(), err
+
+
+def test_unmatched_broken_links_are_left_out(tmp_path, capsys):
+    import cv2
+
+    for side in ("L", "R"):
+        (tmp_path / side).mkdir()
+        cv2.imwrite(str(tmp_path / side / "a.png"), np.zeros((64, 96, 3), np.uint8))
+    (tmp_path / "L" / "gone.png").symlink_to(tmp_path / "nowhere.png")
+    code, _, err = run(["infer", str(tmp_path / "L"), str(tmp_path / "R"), "-o", str(tmp_path / "out")] + FAST,
+                       capsys)
+    assert code == 0 and "1 left image(s) without a namesake" in err, err
+
+
+def test_bench_and_export_may_name_the_swapped_pair(capsys):
+    # Only the commands that give disparities refuse the shipped pair in the other order (a random network).
+    code, out, err = run(["bench", "--height", "32", "--width", "64", "--repeats", "1", "--warmup", "0",
+                          "--max-disp", "32", "--ops", "reference", "--cost-volumes", "norm_correlation,gwc"], capsys)
+    assert code == 0, err
 
 
 def test_pairs_that_would_write_one_file_are_refused(tmp_path, capsys):

@@ -90,7 +90,7 @@ def test_loss_without_valid_pixels_is_zero_with_a_graph():
 
 def test_loss_without_valid_pixels_stays_zero_beside_a_nan():
     full = torch.ones(1, 4, 4)
-    full[0, 1, 2] = float("nan")
+    full[0, 1, 2], full[0, 2, 2], full[0, 3, 3] = float("nan"), float("inf"), -float("inf")
     full.requires_grad_()
     loss = disparity_loss(full, torch.ones(1, 1, 1), torch.zeros(1, 4, 4))
     assert loss.item() == 0.0

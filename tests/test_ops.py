@@ -248,9 +248,11 @@ def test_compiled_context_upsample_backward_with_channels_last_weights():
     ("conv3x3_winograd", [(1, 2, 4, 4), (0, 2, 3, 3), (0,)]),
 ])
 def test_empty_sizes_agree_with_the_reference(op, shapes):
-    args = [torch.rand(shape, dtype=torch.float64) for shape in shapes]
+    args = [torch.rand(shape, dtype=torch.float64, requires_grad=True) for shape in shapes]
     got, expected = getattr(dcvsm_ext, op)(*args), getattr(reference, op)(*args)
     assert got.shape == expected.shape and got.numel() == 0
+    for out in (got, expected):  # a graph to the inputs, as for any other size
+        assert all(g is not None and g.eq(0).all() for g in torch.autograd.grad(out.sum(), args))
 
 
 def test_conv3x3_reference_under_autocast_computes_in_the_input_dtype():

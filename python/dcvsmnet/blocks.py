@@ -23,7 +23,8 @@ class Conv3d(nn.Conv3d):
     channels-last downstream). But it sums in another order: results move by float32 rounding,
     which through the top-k choice can shift single pixels, so this is opt-in
     (`DCVSMNet.use_onednn`); by default the convolutions are the authors' (with ops="reference", their
-    numbers bit for bit on an AVX512 CPU; the fused ops differ from theirs by float32 rounding).
+    numbers bit for bit on an AVX512 CPU, except that exactly equal top-k costs take the smaller
+    disparity, where their unstable sort may take another; the fused ops differ by float32 rounding).
     """
 
     onednn = False

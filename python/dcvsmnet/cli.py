@@ -77,8 +77,10 @@ def load_model(args) -> DCVSMNet:
     config = DCVSMNetConfig(cost_volumes(args), DCVSMNetConfig().max_disp if args.max_disp is None else args.max_disp)
     args.weights = args.checkpoint or "the shipped weights (trained on procedural scenes only)"
     shipped = DCVSMNetConfig().cost_volumes
-    if not args.checkpoint and config.cost_volumes != shipped and set(config.cost_volumes) == set(shipped):
+    if (getattr(args, "wants_disparities", False) and has_pretrained() and not args.checkpoint
+            and config.cost_volumes != shipped and set(config.cost_volumes) == set(shipped)):
         # The order matters (upper, lower branch): the swapped pair is another network, with no weights.
+        # Timing or exporting it (bench, export) is fine; its disparities are not.
         raise UsageError(f"--cost-volumes {','.join(config.cost_volumes)}: the shipped weights are "
                          f"{','.join(shipped)} (upper, lower branch), in that order")
     if args.checkpoint and not pathlib.Path(args.checkpoint).exists():
@@ -141,19 +143,18 @@ def check_writable(path: pathlib.Path, overwrite: bool) -> None:
         raise UsageError(f"{path} is a folder")
     if path.exists() and not overwrite:
         raise UsageError(f"{path} exists (use --overwrite to replace it)")
-    parent = next((p for p in path.parents if p.exists()), None)  # the nearest one there is
-    if parent is not None and not parent.is_dir():
-        raise UsageError(f"{path}: {parent} is a file, not a folder")
+    io.check_parent_folders(path)
 
 
 def check_distinct(outputs: list[pathlib.Path], pairs: list[tuple[pathlib.Path, pathlib.Path]]) -> None:
     """Refuses, before any work, two outputs of one path (-o and --color) and an output onto an input
     image (--overwrite is for earlier outputs)."""
     inputs = {p.resolve() for pair in pairs for p in pair}
+    input_files = {(s.st_dev, s.st_ino) for s in (p.stat() for pair in pairs for p in pair)}  # hard links too
     seen = set()
     for output in outputs:
         where = output.resolve()  # through links and "..": the file that would be written
-        if where in inputs:
+        if where in inputs or output.is_file() and (output.stat().st_dev, output.stat().st_ino) in input_files:
             raise UsageError(f"{output}: is an input image; write the outputs elsewhere")
         if where in seen:
             raise UsageError(f"{output}: named as two outputs (-o and --color)")
@@ -162,12 +163,13 @@ def check_distinct(outputs: list[pathlib.Path], pairs: list[tuple[pathlib.Path, 
 
 def check_max_disp(args, widths) -> None:
     """An explicit --max-disp above the widest image (padded to the network's stride of 32) searches
-    disparities that cannot occur, at a cost that grows with it: refused."""
+    disparities that cannot occur, at a cost that grows with it: refused, unless it is at most the
+    default (which runs on any image)."""
     if args.max_disp is None:
         return
     DCVSMNetConfig(max_disp=args.max_disp)  # a multiple of 32 first
     widest = -(-max(widths) // 32) * 32
-    if args.max_disp > widest:
+    if args.max_disp > max(widest, DCVSMNetConfig().max_disp):
         raise UsageError(f"--max-disp {args.max_disp} exceeds the image width ({max(widths)} px, {widest} padded): "
                          "no disparity can be that large")
 
@@ -224,14 +226,14 @@ def find_pairs(left: str, right: str) -> list[tuple[pathlib.Path, pathlib.Path]]
 
     def listing(spec: str, path: pathlib.Path) -> dict[str, pathlib.Path]:
         files = sorted(path.iterdir()) if path.is_dir() else [pathlib.Path(f) for f in sorted(glob.glob(spec))]
-        images = [f for f in files if f.suffix.lower() in IMAGE_SUFFIXES]
-        broken = next((f for f in images if f.is_symlink() and not f.exists()), None)
-        if broken is not None:
-            raise UsageError(f"{broken}: a link to {os.readlink(broken)}, which does not exist")
-        return {f.name: f for f in images if f.is_file()}
+        # Links too, broken or not: a broken one is an error only where it has a namesake.
+        return {f.name: f for f in files if f.suffix.lower() in IMAGE_SUFFIXES and (f.is_file() or f.is_symlink())}
 
     lefts, rights = listing(left, lp), listing(right, rp)
     pairs = [(lefts[name], rights[name]) for name in sorted(lefts.keys() & rights.keys())]
+    broken = next((p for pair in pairs for p in pair if not p.exists()), None)
+    if broken is not None:
+        raise UsageError(f"{broken}: a link to {os.readlink(broken)}, which does not exist")
     if not pairs:
         raise UsageError(f"no pairs: no image name is in both {left} ({len(lefts)} images) and {right} "
                          f"({len(rights)} images)")
@@ -268,7 +270,7 @@ def infer(args) -> int:
     many = len(pairs) > 1 or output.is_dir() or not output.suffix or names_folder
     if many and not names_folder and not output.is_dir() and output.suffix.lower() in io.DISPARITY_WRITERS:
         raise UsageError(f"{output}: {len(pairs)} pairs need an output folder, not a {output.suffix} file")
-    if not many and args.format is not None:
+    if not many and args.format is not None and output.suffix.lower() != f".{args.format}":
         raise UsageError(f"--format is the file type in an output folder; {output} names the file (and type)")
     if many:
         targets = [output / f"{lp.stem}.{args.format or 'pfm'}" for lp, _ in pairs]
@@ -325,7 +327,8 @@ def infer(args) -> int:
                 progress(target)
     except (ValueError, OSError, RuntimeError):  # main prints the error: say where the run stopped
         if len(pairs) > 1:
-            print(f"dcvsm: stopped at pair {pairs[written][0].name} ({written + 1} of {len(pairs)}); "
+            at = min(written, len(pairs) - 1)
+            print(f"dcvsm: stopped at pair {pairs[at][0].name} ({at + 1} of {len(pairs)}); "
                   f"{written} outputs written", file=sys.stderr)
         raise
     if args.color:
@@ -591,7 +594,7 @@ def make_parser() -> argparse.ArgumentParser:
     p.add_argument("--overwrite", action="store_true")
     add_model_options(p)
     add_fast_options(p)
-    p.set_defaults(run=demo)
+    p.set_defaults(run=demo, wants_disparities=True)  # a random network's are meaningless
 
     p = sub.add_parser("infer", help="disparity maps for one pair or many")
     p.add_argument("left", help="left image, folder or glob")
@@ -610,7 +613,7 @@ def make_parser() -> argparse.ArgumentParser:
     depth.add_argument("--doffs", type=float, help="x-difference of the principal points in pixels (default 0)")
     add_model_options(p)
     add_fast_options(p)
-    p.set_defaults(run=infer)
+    p.set_defaults(run=infer, wants_disparities=True)  # a random network's are meaningless
 
     p = sub.add_parser("eval", help="the paper's metrics on a benchmark: a table, a per-image CSV, a summary JSON",
                        description="Score the network on a benchmark in its official layout. KITTI 2015: "
@@ -628,7 +631,7 @@ def make_parser() -> argparse.ArgumentParser:
     p.add_argument("--overwrite", action="store_true")
     add_model_options(p)
     add_fast_options(p)
-    p.set_defaults(run=evaluate_command)
+    p.set_defaults(run=evaluate_command, wants_disparities=True)  # a random network's are meaningless
 
     p = sub.add_parser("bench", help="time the network's forward at one size on this machine",
                        description="Times the eval forward (no_grad, CUDA synchronised) on random inputs and "

@@ -30,9 +30,7 @@ def atomic_output(path, mode: str = "wb"):
     path = pathlib.Path(path)
     if path.is_dir():  # else os.replace fails at the end, naming the temporary file
         raise IsADirectoryError(f"{path}: is a folder, not a file to write")
-    parent = next((p for p in path.parents if p.exists()), None)  # the nearest one there is
-    if parent is not None and not parent.is_dir():  # else mkdir says "File exists"
-        raise NotADirectoryError(f"{path}: {parent} is a file, not a folder")
+    check_parent_folders(path)  # else mkdir says "File exists"
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
@@ -46,6 +44,15 @@ def atomic_output(path, mode: str = "wb"):
         with contextlib.suppress(FileNotFoundError):
             os.unlink(tmp)
         raise
+
+
+def check_parent_folders(path) -> None:
+    """Raises NotADirectoryError when the nearest existing parent of `path` is a file (no file can be
+    written there)."""
+    path = pathlib.Path(path)
+    parent = next((p for p in path.parents if p.exists()), None)
+    if parent is not None and not parent.is_dir():
+        raise NotADirectoryError(f"{path}: {parent} is a file, not a folder")
 
 
 def _cv2():

@@ -20,9 +20,9 @@ def quarter_ground_truth(gt: torch.Tensor) -> torch.Tensor:
 
 def _smooth_l1(est: torch.Tensor, gt: torch.Tensor, mask: torch.Tensor, scale: float | None) -> torch.Tensor:
     """The mean over mask (scale None), else the sum times scale; 0 with a graph where mask is empty
-    (nan_to_num: a NaN estimate outside the mask must not make that 0 a NaN)."""
+    (with NaN and inf estimates zeroed first, which would make that 0 a NaN)."""
     if not mask.any():
-        return est.nan_to_num().sum() * 0
+        return est.nan_to_num(nan=0.0, posinf=0.0, neginf=0.0).sum() * 0
     if scale is None:
         return F.smooth_l1_loss(est[mask], gt[mask])
     return F.smooth_l1_loss(est[mask], gt[mask], reduction="sum") * scale

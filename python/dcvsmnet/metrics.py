@@ -4,8 +4,8 @@ over the images of the batch. Rates are fractions (0..1), not percent.
 est, gt: Tensor[B, H, W] (or [H, W]); mask: bool Tensor of the same shape, usually `valid_mask(gt)`.
 Images whose mask is empty are left out of the mean; NaN if all are (the authors' scripts return 0).
 Their scripts also leave out images with under 10 % of their valid pixels in range: that is a rule of
-the evaluation protocol, applied by `dcvsmnet.evaluate`, not here. Results are float32, or float64 for
-float64 inputs.
+the evaluation protocol, applied by `dcvsmnet.evaluate`, not here. Results are in est's dtype, at
+least float32.
 """
 
 from __future__ import annotations
