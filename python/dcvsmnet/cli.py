@@ -594,7 +594,7 @@ def make_parser() -> argparse.ArgumentParser:
     p.add_argument("--overwrite", action="store_true")
     add_model_options(p)
     add_fast_options(p)
-    p.set_defaults(run=demo, wants_disparities=True)  # a random network's are meaningless
+    p.set_defaults(run=demo, wants_disparities=True)  # demo, infer, eval: see load_model
 
     p = sub.add_parser("infer", help="disparity maps for one pair or many")
     p.add_argument("left", help="left image, folder or glob")
@@ -613,7 +613,7 @@ def make_parser() -> argparse.ArgumentParser:
     depth.add_argument("--doffs", type=float, help="x-difference of the principal points in pixels (default 0)")
     add_model_options(p)
     add_fast_options(p)
-    p.set_defaults(run=infer, wants_disparities=True)  # a random network's are meaningless
+    p.set_defaults(run=infer, wants_disparities=True)
 
     p = sub.add_parser("eval", help="the paper's metrics on a benchmark: a table, a per-image CSV, a summary JSON",
                        description="Score the network on a benchmark in its official layout. KITTI 2015: "
@@ -631,7 +631,7 @@ def make_parser() -> argparse.ArgumentParser:
     p.add_argument("--overwrite", action="store_true")
     add_model_options(p)
     add_fast_options(p)
-    p.set_defaults(run=evaluate_command, wants_disparities=True)  # a random network's are meaningless
+    p.set_defaults(run=evaluate_command, wants_disparities=True)
 
     p = sub.add_parser("bench", help="time the network's forward at one size on this machine",
                        description="Times the eval forward (no_grad, CUDA synchronised) on random inputs and "
