@@ -87,7 +87,7 @@ def load_model(args) -> DCVSMNet:
         raise UsageError(f"--checkpoint {args.checkpoint}: no such file")
     if args.checkpoint:
         model = load_checkpoint(args.checkpoint, variant=config if args.cost_volumes else None, max_disp=args.max_disp)
-    elif has_pretrained() and config.cost_volumes == DCVSMNetConfig().cost_volumes:
+    elif has_pretrained() and config.cost_volumes == shipped:
         model = load_pretrained(max_disp=config.max_disp)
     else:
         args.weights = "random"
@@ -150,15 +150,21 @@ def check_distinct(outputs: list[pathlib.Path], pairs: list[tuple[pathlib.Path, 
     """Refuses, before any work, two outputs of one path (-o and --color) and an output onto an input
     image (--overwrite is for earlier outputs)."""
     inputs = {p.resolve() for pair in pairs for p in pair}
-    input_files = {(s.st_dev, s.st_ino) for s in (p.stat() for pair in pairs for p in pair)}  # hard links too
+    input_files = {_file_id(p) for pair in pairs for p in pair}  # hard links too
     seen = set()
     for output in outputs:
         where = output.resolve()  # through links and "..": the file that would be written
-        if where in inputs or output.is_file() and (output.stat().st_dev, output.stat().st_ino) in input_files:
+        if where in inputs or output.is_file() and _file_id(output) in input_files:
             raise UsageError(f"{output}: is an input image; write the outputs elsewhere")
         if where in seen:
             raise UsageError(f"{output}: named as two outputs (-o and --color)")
         seen.add(where)
+
+
+def _file_id(path: pathlib.Path) -> tuple[int, int]:
+    """(device, inode): the same for every name of one file."""
+    stat = path.stat()
+    return stat.st_dev, stat.st_ino
 
 
 def check_max_disp(args, widths) -> None:
