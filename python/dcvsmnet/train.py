@@ -309,6 +309,9 @@ class Trainer:
         self.best_epe = math.inf
         self.history: list[dict] = []
         self.pending_losses: list[float] = []  # since the last log line
+        # BatchNorm's running statistics before a step, to undo a skipped step's (see train_step).
+        self._buffers = list(self.model.buffers())
+        self._buffers_before = [torch.empty_like(b) for b in self._buffers]
         self.net = self.model
         if world > 1:
             ids = [self.process.device.index] if self.process.device.type == "cuda" else None
@@ -393,9 +396,9 @@ class Trainer:
         left, right = batch["left"], batch["right"]
         if c.channels_last:
             left, right = (t.contiguous(memory_format=torch.channels_last) for t in (left, right))
-        # The train-mode forward updates BatchNorm's running statistics: kept, to undo a skipped step's.
-        buffers = list(self.model.buffers())
-        saved = [b.clone() for b in buffers]
+        # The train-mode forward updates BatchNorm's running statistics: kept, to undo a skipped step's
+        # (one fused copy into tensors made once, not ~200 allocations a step).
+        torch._foreach_copy_(self._buffers_before, self._buffers)
         with torch.autocast(self.process.device.type, dtype=torch.bfloat16, enabled=c.bf16):
             full, quarter = self.net(left, right)
         loss = disparity_loss(full.float(), quarter.float(), batch["disparity"], max_disp=c.max_disp,
@@ -416,8 +419,7 @@ class Trainer:
         if not finite:  # a NaN or inf (a bad pixel in the data, an overflow) would make every weight NaN for good
             self.optimizer.zero_grad(set_to_none=True)
             with torch.no_grad():
-                for buffer, value in zip(buffers, saved):
-                    buffer.copy_(value)
+                torch._foreach_copy_(self._buffers, self._buffers_before)
             return math.nan  # the log counts the step as skipped
         self.optimizer.step()
         return value
