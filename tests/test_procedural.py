@@ -230,6 +230,25 @@ def test_device_changes_only_rounding(device):
         assert (other[view].cpu() - cpu[view]).abs().lt(1e-3).float().mean() > 0.995
 
 
+@pytest.mark.skipif(sys.platform != "linux", reason="fork is the start method this is about")
+def test_forked_workers_share_the_texture_bank_built_by_the_dataset(monkeypatch):
+    """Workers forked after ProceduralStereo() use its bank: none of them builds one (a build in a worker
+    would fail here, since the tile makers raise from the moment the dataset exists)."""
+    procedural._texture_atlas.cache_clear()
+    dataset = ProceduralStereo(4, 32, 64, seed=5, max_disp=32)
+
+    def no_build(*args):
+        raise AssertionError("a worker built its own texture bank")
+
+    monkeypatch.setattr(procedural, "_image_tiles", no_build)
+    monkeypatch.setattr(procedural, "_procedural_tiles", no_build)
+    loader = torch.utils.data.DataLoader(dataset, batch_size=2, num_workers=2, multiprocessing_context="fork")
+    batches = list(loader)
+    monkeypatch.undo()
+    expected = generate([procedural.dataset_seed(5, i) for i in (0, 1)], 32, 64, max_disp=32)
+    torch.testing.assert_close(batches[0]["disparity"], expected["disparity"], atol=1e-6, rtol=0)
+
+
 def test_dataset_with_dataloader_workers():
     dataset = ProceduralStereo(4, 32, 64, seed=3, max_disp=32)
     assert len(dataset) == 4
