@@ -227,6 +227,21 @@ def test_user_errors_exit_2_with_one_line(tmp_path, capsys):
         assert "Traceback" not in err
 
 
+def test_bf16_on_a_cpu_without_bfloat16_convolutions_names_the_option(tmp_path, capsys, monkeypatch):
+    """Refused before the model is built, in the CLI's words (not optimize_for_inference's dtype=)."""
+    from dcvsmnet import fast
+
+    monkeypatch.setattr(fast, "bfloat16_supported", lambda device: False)
+    left, right = write_pair(tmp_path)
+    for argv in (["infer", str(left), str(right), "-o", str(tmp_path / "o.pfm")], ["demo", "-o", str(tmp_path)],
+                 ["bench", "--height", "64", "--width", "128", "--max-disp", "32"]):
+        code, _, err = run(argv + ["--fast", "--bf16"], capsys)
+        assert code == 2 and err.strip().splitlines()[-1] == (
+            "dcvsm: error: --bf16: this CPU has no bfloat16 convolutions (a CPU needs AMX, avx512bw/vl/dq or "
+            "avx_ne_convert for oneDNN's); leave --bf16 out for float32"), (argv, err)
+    assert not (tmp_path / "o.pfm").exists()
+
+
 def test_a_failed_pair_is_named_and_the_outputs_before_it_kept(tmp_path, capsys, monkeypatch):
     import cv2
 

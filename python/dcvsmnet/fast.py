@@ -660,8 +660,8 @@ def bfloat16_supported(device: torch.device | str) -> bool:
     bfloat16, or a CPU on which oneDNN has bfloat16 convolutions (AMX, avx512bw/vl/dq or avx_ne_convert;
     an AVX2-only CPU has none, and PyTorch's fallback there is slower than float32)."""
     device = torch.device(device)
-    if device.type == "cuda":
-        return torch.cuda.is_bf16_supported()
+    if device.type == "cuda":  # this card's, not the current one's (torch.cuda.is_bf16_supported)
+        return torch.cuda.get_device_capability(device) >= (8, 0)
     return device.type == "cpu" and _has_onednn_fusion() and torch.ops.mkldnn._is_mkldnn_bf16_supported()
 
 
