@@ -499,6 +499,11 @@ def test_optimize_rejects_bfloat16_where_the_cpu_has_none(small_model, monkeypat
         optimize_for_inference(small_model, dtype=torch.bfloat16)
 
 
+@pytest.mark.skipif(torch.cuda.is_available(), reason="what a machine without CUDA answers")
+def test_bfloat16_supported_is_false_for_cuda_without_a_gpu():
+    assert bfloat16_supported("cuda") is False and bfloat16_supported("cuda:1") is False
+
+
 def test_optimize_rejects_other_modules(small_model):
     with pytest.raises(ValueError, match="model must be a DCVSMNet, got Conv2d"):
         optimize_for_inference(nn.Conv2d(3, 3, 1))

@@ -661,7 +661,7 @@ def bfloat16_supported(device: torch.device | str) -> bool:
     an AVX2-only CPU has none, and PyTorch's fallback there is slower than float32)."""
     device = torch.device(device)
     if device.type == "cuda":  # this card's, not the current one's (torch.cuda.is_bf16_supported)
-        return torch.cuda.get_device_capability(device) >= (8, 0)
+        return torch.cuda.is_available() and torch.cuda.get_device_capability(device) >= (8, 0)
     return device.type == "cpu" and _has_onednn_fusion() and torch.ops.mkldnn._is_mkldnn_bf16_supported()
 
 

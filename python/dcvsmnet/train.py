@@ -310,8 +310,11 @@ class Trainer:
         self.history: list[dict] = []
         self.pending_losses: list[float] = []  # since the last log line
         # BatchNorm's running statistics before a step, to undo a skipped step's (see train_step).
-        self._buffers = list(self.model.buffers())
-        self._buffers_before = [torch.empty_like(b) for b in self._buffers]
+        # Grouped by dtype (float statistics, int64 counts): CUDA fuses a foreach copy of one dtype only.
+        groups: dict[torch.dtype, list[torch.Tensor]] = {}
+        for buffer in self.model.buffers():
+            groups.setdefault(buffer.dtype, []).append(buffer)
+        self._buffers = [(live, [torch.empty_like(b) for b in live]) for live in groups.values()]
         self.net = self.model
         if world > 1:
             ids = [self.process.device.index] if self.process.device.type == "cuda" else None
@@ -397,8 +400,9 @@ class Trainer:
         if c.channels_last:
             left, right = (t.contiguous(memory_format=torch.channels_last) for t in (left, right))
         # The train-mode forward updates BatchNorm's running statistics: kept, to undo a skipped step's
-        # (one fused copy into tensors made once, not ~200 allocations a step).
-        torch._foreach_copy_(self._buffers_before, self._buffers)
+        # (a fused copy per dtype into tensors made once, not ~300 allocations a step).
+        for live, kept in self._buffers:
+            torch._foreach_copy_(kept, live)
         with torch.autocast(self.process.device.type, dtype=torch.bfloat16, enabled=c.bf16):
             full, quarter = self.net(left, right)
         loss = disparity_loss(full.float(), quarter.float(), batch["disparity"], max_disp=c.max_disp,
@@ -419,7 +423,8 @@ class Trainer:
         if not finite:  # a NaN or inf (a bad pixel in the data, an overflow) would make every weight NaN for good
             self.optimizer.zero_grad(set_to_none=True)
             with torch.no_grad():
-                torch._foreach_copy_(self._buffers, self._buffers_before)
+                for live, kept in self._buffers:
+                    torch._foreach_copy_(live, kept)
             return math.nan  # the log counts the step as skipped
         self.optimizer.step()
         return value
