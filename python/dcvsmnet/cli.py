@@ -60,13 +60,10 @@ def fast_dtype(args) -> torch.dtype | None:
             raise UsageError("--bf16 needs --fast")
         return None
     if args.bf16:
-        from .fast import bfloat16_supported
+        from .fast import no_bfloat16_reason
 
-        device = parse_device(args.device)
-        if not bfloat16_supported(device):
-            what = torch.cuda.get_device_name(device) if device.type == "cuda" else "this CPU"
-            raise UsageError(f"--bf16: {what} has no bfloat16 convolutions (a CPU needs AMX, avx512bw/vl/dq "
-                             "or avx_ne_convert for oneDNN's); leave --bf16 out for float32")
+        if reason := no_bfloat16_reason(parse_device(args.device)):
+            raise UsageError(f"--bf16: {reason}; leave --bf16 out for float32")
     return torch.bfloat16 if args.bf16 else torch.float16 if args.half else torch.float32
 
 

@@ -665,6 +665,15 @@ def bfloat16_supported(device: torch.device | str) -> bool:
     return device.type == "cpu" and _has_onednn_fusion() and torch.ops.mkldnn._is_mkldnn_bf16_supported()
 
 
+def no_bfloat16_reason(device: torch.device) -> str | None:
+    """None where `bfloat16_supported(device)`, else the reason, for the refusals of
+    `optimize_for_inference` and of the CLI's --bf16."""
+    if bfloat16_supported(device):
+        return None
+    what = torch.cuda.get_device_name(device) if device.type == "cuda" else "this CPU"
+    return f"{what} has no bfloat16 convolutions (a CPU needs AMX, avx512bw/vl/dq or avx_ne_convert for oneDNN's)"
+
+
 def optimize_for_inference(model: DCVSMNet, *, dtype: torch.dtype = torch.float32, height: int | None = None,
                            width: int | None = None, batch_size: int | None = None, cuda_graphs: bool = True,
                            channels_last: bool = True, max_graphs: int = 4,
@@ -691,10 +700,8 @@ def optimize_for_inference(model: DCVSMNet, *, dtype: torch.dtype = torch.float3
     device = next(model.parameters()).device
     if dtype == torch.float16 and device.type != "cuda":
         raise ValueError(f"dtype=torch.float16 needs a model on a CUDA device, got {device}")
-    if dtype == torch.bfloat16 and not bfloat16_supported(device):
-        what = torch.cuda.get_device_name(device) if device.type == "cuda" else "this CPU"
-        raise ValueError(f"dtype=torch.bfloat16: {what} has no bfloat16 convolutions (a CPU needs AMX, "
-                         "avx512bw/vl/dq or avx_ne_convert for oneDNN's); use torch.float32")
+    if dtype == torch.bfloat16 and (reason := no_bfloat16_reason(device)):
+        raise ValueError(f"dtype=torch.bfloat16: {reason}; use torch.float32")
     if (height is None) != (width is None):
         raise ValueError(f"height and width go together, got height={height!r}, width={width!r}")
     if batch_size is not None and height is None:
