@@ -69,9 +69,11 @@ def test_parameter_counts(upstream):
 # on a near-tie of the top-2 selection (two costs 3e-8 apart at one quarter-resolution pixel, whose
 # flip moves 144 full-resolution pixels by 1.1 px). So two checks:
 # - bit for bit in float32 (1e-4 px), where the CPU's float32 convolutions round as on the machine that
-#   made the vectors: the AVX512 kernels (every Intel machine of the sessions up to 2026-12-13). An
-#   AVX2-only EPYC's kernels round otherwise: there the reference ops are 1.1 px off at those 144 pixels
-#   and up to 1.9e-3 px off in train mode (measured 2026-12-17), so the check is skipped there. The
+#   made the vectors: Intel's AVX512 kernels (every Intel machine of the sessions up to 2026-12-13).
+#   AMD's EPYCs round otherwise, so the check is skipped there: on an AVX2-only one the reference ops
+#   are 1.1 px off at those 144 pixels and up to 1.9e-3 px off in train mode (measured 2026-12-17); on
+#   an AVX512 one (avx512_bf16, 2026-12-20) 1.1 px at the same 144 pixels, 1.3e-4 px (train full) and
+#   2.9e-4 px (train quarter), the capability torch reports being the same "AVX512" as Intel's. The
 #   fused volumes sum each group's channels in order, as torch does for most elements, but torch's
 #   reduction changes order on the tail of each slice (an internal, machine-dependent blocking), so they
 #   differ by an ulp on a few elements; measured on AVX512: eval 2.3e-5 px, train full 5.3e-5 px, train
@@ -84,11 +86,25 @@ _AUTHORS_VECTORS_OPS = [
     pytest.param("ext", marks=pytest.mark.xfail(
         strict=True, reason="float32 rounding order vs torch's reduction; quarter output off by 1.45e-4 px")),
 ]
-_ROUNDS_LIKE_THE_VECTORS = torch.backends.cpu.get_cpu_capability() == "AVX512"
 
 
-@pytest.mark.skipif(not _ROUNDS_LIKE_THE_VECTORS, reason="float32 kernels of another instruction set (not AVX512) "
-                    "round otherwise; test_reproduces_authors_vectors_in_float64 runs instead")
+def _cpu_vendor() -> str:
+    """The x86 vendor string (GenuineIntel, AuthenticAMD) from /proc/cpuinfo; "" where there is none."""
+    try:
+        with open("/proc/cpuinfo", encoding="ascii", errors="replace") as f:
+            for line in f:
+                if line.startswith("vendor_id"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return ""
+
+
+_ROUNDS_LIKE_THE_VECTORS = _cpu_vendor() == "GenuineIntel" and torch.backends.cpu.get_cpu_capability() == "AVX512"
+
+
+@pytest.mark.skipif(not _ROUNDS_LIKE_THE_VECTORS, reason="float32 kernels other than Intel's AVX512 ones round "
+                    "otherwise; test_reproduces_authors_vectors_in_float64 runs instead")
 @pytest.mark.parametrize("ops", _AUTHORS_VECTORS_OPS)
 def test_reproduces_authors_vectors(upstream, ops):
     model = dcvsmnet.load_checkpoint(upstream["checkpoint"], ops=ops)
