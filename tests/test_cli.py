@@ -15,6 +15,9 @@ from dcvsmnet.cli import main
 
 # A small random-weight network keeps these fast: 64 disparities.
 FAST = ["--max-disp", "64"]
+# A train command that ends within seconds whether or not it is refused (a test of a refusal must not train for hours).
+ONE_STEP = ["--max-steps", "1", "--epoch-size", "2", "--batch-size", "1", "--val-size", "1", "--device", "cpu",
+            "--workers", "0"]
 
 
 def write_pair(folder, height=64, width=96, seed=0):
@@ -369,6 +372,14 @@ def test_export_writes_an_onnx_file_that_onnxruntime_runs(tmp_path, capsys):
     (["bench", "--device", "tpu"], "--device must be cpu or cuda"),
     (["train", "--dataset", "sceneflow", "--output-dir", "run"], "needs a root"),
     (["train", "--dataset", "procedural", "--output-dir", "run", "--crop", "60x128"], "multiples of 32"),
+    (["export", "--onnx", "x.onnx", "--height", "64", "--width", "128", "--max-disp", "1024"],
+     "--max-disp 1024 exceeds the image width (128 px, 128 padded)"),
+    (["train", "--dataset", "procedural", "--output-dir", "run", "--crop", "64x128", "--max-disp", "1024"] + ONE_STEP,
+     "max_disp 1024 exceeds the training crop's width (128 px, 128 padded)"),
+    (["train", "--dataset", "procedural", "--output-dir", "run", "--root", "data"] + ONE_STEP,
+     "dataset 'procedural' generates its scenes: it takes no root folder (--root)"),
+    (["train", "--dataset", "procedural", "--output-dir", "run", "--init", "nope.pt", "--device", "cpu"],
+     "init nope.pt: no such file"),
 ])
 def test_export_and_train_errors_exit_2_with_one_line(tmp_path, capsys, monkeypatch, argv, message):
     monkeypatch.chdir(tmp_path)

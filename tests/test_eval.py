@@ -169,6 +169,17 @@ def test_unknown_masks_are_left_out_not_guessed(tmp_path):
     assert csv_text[2].split(",")[1:3] == ["", ""]  # unknown -> empty cells
 
 
+def test_an_image_without_ground_truth_is_left_out_and_listed(tmp_path):
+    import cv2
+
+    designs = write_kitti(tmp_path, 2015)
+    cv2.imwrite(str(tmp_path / "training/disp_occ_0/000001_10.png"), np.zeros((H, W), np.uint16))  # all invalid
+    result = evaluate(stub_predictor(designs), "kitti2015", tmp_path, output_dir=tmp_path)
+    assert [r["counted"] for r in result.rows] == [True, False]
+    assert result.summary["images"] == 1 and result.summary["images_left_out"] == ["000001_10"]
+    assert result.metrics["D1-all"] == pytest.approx(100 * 1024 / 5120)  # image 0 alone
+
+
 def test_limit_model_and_prediction_checks(tmp_path):
     designs = write_kitti(tmp_path, 2012)
     stub = stub_predictor(designs)
@@ -272,6 +283,7 @@ def eval_errors(tmp_path):
         (cmd("kitti2015", "k", "--split", "val"), "unknown split 'val'"),
         (cmd("kitti2015", "k", "--split", "test"), "no ground truth for 1 of 1 samples"),
         (cmd("kitti2015", "k", "--limit", "0"), "--limit must be >= 1"),
+        (cmd("kitti2015", "k", "--max-disp", "1024"), f"--max-disp 1024 exceeds the image width ({W} px, 96 padded)"),
     ]
 
 

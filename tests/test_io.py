@@ -27,6 +27,7 @@ def test_pfm_big_endian_bottom_row_first(tmp_path):
     (b"P6\n2 2\n255\n" + bytes(12), "not a PFM file"),
     (b"Pf\n4 4\n-1.0\n" + bytes(20), "PFM truncated"),
     (b"Pf\n2 2\nabc\n" + bytes(16), "not a number"),
+    (b"Pf\n4 " + b"9" * 5000 + b"\n-1\n", "bad.pfm: not a PFM file"),  # was Python's int() digit limit, unnamed
 ])
 def test_bad_pfm_is_rejected(tmp_path, content, message):
     path = tmp_path / "bad.pfm"
@@ -156,7 +157,44 @@ def test_pfm_writer_refuses_empty_and_non_numeric(tmp_path):
         io.write_pfm(tmp_path / "x.pfm", np.array([["abc"]]))
     with pytest.raises(ValueError, match="write_kitti_disparity takes an array of real numbers"):
         io.write_kitti_disparity(tmp_path / "x.png", np.ones((2, 2), np.complex64))
+    with pytest.raises(ValueError, match="write_npy takes a non-empty array"):
+        io.write_npy(tmp_path / "x.npy", np.zeros((0, 4)))  # as the other two disparity writers
     assert list(tmp_path.iterdir()) == []
+
+
+def test_writers_take_tensors_that_require_grad(tmp_path):
+    import torch
+
+    disparity = torch.full((2, 3), 1.5, requires_grad=True)
+    for suffix in (".pfm", ".png", ".npy"):
+        io.write_disparity(tmp_path / f"d{suffix}", disparity)
+        assert np.array_equal(io.read_disparity(tmp_path / f"d{suffix}"), np.full((2, 3), 1.5, np.float32))
+
+
+def test_a_write_error_names_the_output(tmp_path, monkeypatch):
+    import errno
+    import os
+
+    def full_disk(fd):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(os, "fsync", full_disk)
+    with pytest.raises(OSError, match=r"No space left on device: '.*out\.pfm'"):
+        io.write_pfm(tmp_path / "out.pfm", np.ones((2, 2)))
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_image_width_reads_a_png_header_and_decodes_anything_else(tmp_path):
+    import cv2
+
+    cv2.imwrite(str(tmp_path / "a.png"), np.zeros((5, 37, 3), np.uint8))
+    cv2.imwrite(str(tmp_path / "a.jpg"), np.zeros((5, 41, 3), np.uint8))
+    assert io.image_width(tmp_path / "a.png") == 37 and io.image_width(tmp_path / "a.jpg") == 41
+    (tmp_path / "bad.png").write_bytes(b"\x89PNG\r\n\x1a\n")
+    with pytest.raises(io.UnreadableFileError, match="bad.png: not a readable image"):
+        io.image_width(tmp_path / "bad.png")
+    with pytest.raises(io.UnreadableFileError, match="nope.png: no such file"):
+        io.image_width(tmp_path / "nope.png")
 
 
 def test_pfm_windows_line_ends_and_non_finite_scale(tmp_path):

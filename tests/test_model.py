@@ -301,6 +301,33 @@ def test_forward_rejects_images_of_the_wrong_kind(left, right, match):
         DCVSMNet(ops="reference").eval()(left, right)
 
 
+@pytest.mark.parametrize("weights, images, match", [
+    (torch.float32, torch.float64, "images are float64 but the network's weights float32"),
+    (torch.float64, torch.float32, "images are float32 but the network's weights float64"),
+    (torch.bfloat16, torch.bfloat16, "a bfloat16 network on the CPU: .*optimize_for_inference"),
+    (torch.float16, torch.float16, "a float16 network on the CPU"),
+])
+def test_forward_rejects_images_unlike_the_weights(weights, images, match):
+    # These used to end deep inside a convolution ("expected scalar type Float but found Half").
+    model = DCVSMNet(max_disp=32, ops="reference").eval().to(weights)
+    x = torch.zeros(1, 3, 64, 128, dtype=images)
+    with pytest.raises(ValueError, match=match):
+        model(x, x)
+
+
+def test_forward_rejects_images_on_another_device():
+    x = torch.zeros(1, 3, 64, 128, device="meta")
+    with pytest.raises(ValueError, match="images are on meta but the network's weights on cpu"):
+        DCVSMNet(max_disp=32, ops="reference").eval()(x, x)
+
+
+def test_forward_under_autocast_takes_float32_images():
+    model = DCVSMNet(max_disp=32, ops="reference").eval()
+    x = torch.zeros(1, 3, 64, 128)
+    with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16):
+        assert model(x, x).shape == (1, 64, 128)
+
+
 @pytest.mark.parametrize(
     "kwargs, match",
     [

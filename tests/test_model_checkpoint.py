@@ -192,6 +192,23 @@ def test_weights_of_another_kind_of_dtype_are_refused(authors):
         load_checkpoint({"model": state}, variant="gwc_and_norm_correlation", ops="reference")
 
 
+def test_weights_that_are_not_finite_are_refused(authors):
+    # A diverged run's weights used to load and give NaN disparities everywhere, without a word.
+    state = dict(authors["model"])
+    weight = state["module.corr_stem.conv.weight"].clone()
+    weight.view(-1)[0] = float("nan")
+    state["module.corr_stem.conv.weight"] = weight
+    with pytest.raises(ValueError, match=r"NaN or infinite weights \(module\.corr_stem\.conv\.\*\): .*diverged"):
+        load_checkpoint({"model": state}, ops="reference")
+
+
+def test_a_training_state_given_as_a_checkpoint_points_to_the_weights(tmp_path):
+    state = tmp_path / "train_state.pt"
+    torch.save({"model": {}, "rng": np.random.get_state()}, state)  # numpy state: a safe load refuses it
+    with pytest.raises(ValueError, match="train_state.pt is a training state, for dcvsm train --resume: load best.pt"):
+        load_checkpoint(state, ops="reference")
+
+
 def test_save_refuses_extras_a_safe_load_cannot_read(tmp_path):
     model, path = DCVSMNet(ops="reference"), tmp_path / "model.ckpt"
     with pytest.raises(ValueError, match=r"extra entry 'epoch' holds .*numpy.*which a safe load"):

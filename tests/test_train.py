@@ -75,6 +75,9 @@ def test_a_run_refused_or_stopped_before_its_first_checkpoint_leaves_a_usable_fo
     (tmp_path / LOG_FILE).write_text('{"step": 0}\n')  # a run killed before its first train_state.pt
     with pytest.raises(ValueError, match=f"no {STATE_FILE} in .*stopped before its first checkpoint; remove"):
         train(TrainConfig("procedural", str(tmp_path), resume=True, **TINY))
+    (tmp_path / LOG_FILE).write_text("")  # a run that failed before its first log line holds nothing to keep
+    train(TrainConfig("procedural", str(tmp_path), max_steps=1, **TINY))
+    assert (tmp_path / STATE_FILE).is_file()
 
 
 def test_a_killed_run_resumes_to_the_same_losses(tmp_path, monkeypatch):

@@ -25,6 +25,7 @@ from .model import DCVSMNet
 
 FORMAT = "dcvsmnet"
 VERSION = 1
+STATE_FILE = "train_state.pt"  # what `dcvsm train` resumes from: weights and optimiser, not a checkpoint
 
 # Their `BasicConv` creates a BatchNorm even with bn=False; the last transposed conv of each
 # hourglass never calls it. We build no such layer and drop its 2 x 2 parameters and buffers.
@@ -215,7 +216,9 @@ def _read(source) -> dict:
     except FileNotFoundError:
         raise
     except Exception as exc:
-        raise ValueError(f"cannot read checkpoint {name!r}: {_load_error(exc)}") from exc
+        hint = (f"; {STATE_FILE} is a training state, for dcvsm train --resume: load best.pt or final.pt "
+                "from its folder" if os.path.basename(name) == STATE_FILE else "")
+        raise ValueError(f"cannot read checkpoint {name!r}: {_load_error(exc)}{hint}") from exc
     if not isinstance(data, dict):
         raise ValueError(f"checkpoint {name!r} holds a {type(data).__name__}, not a dict")
     return data
@@ -256,6 +259,10 @@ def load_checkpoint(source, variant: str | DCVSMNetConfig | None = None,
         raise ValueError("not a DCVSMNet checkpoint: its 'model' entry holds non-tensors "
                          f"({_summarize(set(odd), set(data['model']))})")
     state_dict = {k: v.float() if v.is_floating_point() else v for k, v in data["model"].items()}
+    not_finite = {k for k, v in state_dict.items() if v.is_floating_point() and not torch.isfinite(v).all()}
+    if not_finite:  # its disparities would be NaN everywhere
+        raise ValueError(f"checkpoint holds NaN or infinite weights ({_summarize(not_finite, set(state_dict))}): "
+                         "the run that saved it had diverged")
     wanted = None if variant is None else get_variant(variant)
 
     if data.get("format") == FORMAT:

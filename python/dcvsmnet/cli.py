@@ -24,7 +24,7 @@ import torch
 from . import io
 from .backend import get_ops
 from .checkpoint import load_checkpoint
-from .config import DCVSMNetConfig
+from .config import DCVSMNetConfig, check_max_disp_fits
 from .datasets import DATASETS, SPLITS, check_calib_size, list_samples, read_calib
 from .depth import StereoGeometry, disparity_to_depth
 from .evaluate import evaluate, get_protocol, output_paths, require_ground_truth
@@ -172,16 +172,9 @@ def _file_id(path: pathlib.Path) -> tuple[int, int]:
 
 
 def check_max_disp(args, widths) -> None:
-    """An explicit --max-disp above the widest image (padded to the network's stride of 32) searches
-    disparities that cannot occur, at a cost that grows with it: refused, unless it is at most the
-    default (which runs on any image)."""
-    if args.max_disp is None:
-        return
-    DCVSMNetConfig(max_disp=args.max_disp)  # a multiple of 32 first
-    widest = -(-max(widths) // 32) * 32
-    if args.max_disp > max(widest, DCVSMNetConfig().max_disp):
-        raise UsageError(f"--max-disp {args.max_disp} exceeds the image width ({max(widths)} px, {widest} padded): "
-                         "no disparity can be that large")
+    """An explicit --max-disp that the widest image cannot use: see `check_max_disp_fits`."""
+    if args.max_disp is not None:
+        check_max_disp_fits(args.max_disp, max(widths), "--max-disp", "the image width")
 
 
 # ---- demo --------------------------------------------------------------------------------------------
@@ -360,6 +353,8 @@ def evaluate_command(args) -> int:
     # The data is checked before the model is built: a wrong --root fails at once, in one line.
     samples = list_samples(args.dataset, args.root, split)[:args.limit]
     require_ground_truth(samples, args.dataset, split)
+    if args.max_disp is not None:
+        check_max_disp(args, [io.image_width(s.left) for s in samples])
     model = build_model(args)
     config = getattr(model, "config", None)  # None for a stand-in predictor (the tests' stub)
     weights = getattr(args, "weights", "a stand-in predictor")  # load_model says which weights it used
@@ -505,6 +500,7 @@ def export_command(args) -> int:
         raise UsageError(f"--batch must be >= 1, got {args.batch}")
     output = pathlib.Path(args.onnx)
     check_writable(output, args.overwrite)
+    check_max_disp(args, [args.width])
     model = build_model(args)
     export_onnx(model, output, args.height, args.width, batch=args.batch, opset=args.opset)
     print(f"dcvsm export: wrote {output} ({args.height}x{args.width}, batch {args.batch}, opset {args.opset}; "

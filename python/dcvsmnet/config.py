@@ -111,3 +111,14 @@ def get_variant(variant: str | DCVSMNetConfig) -> DCVSMNetConfig:
     if name not in VARIANTS:
         raise ValueError(f"unknown variant {variant!r}; known: {', '.join(VARIANTS)}")
     return VARIANTS[name]
+
+
+def check_max_disp_fits(max_disp: int, width: int, name: str = "max_disp", what: str = "the image width") -> None:
+    """A max_disp above `width` (padded to the network's stride of 32) searches disparities that cannot
+    occur, at a cost that grows with it: refused, unless it is at most the default (which runs on any
+    image). Raises ValueError naming `name` (the option or argument) and `what` the width is."""
+    DCVSMNetConfig(max_disp=max_disp)  # a multiple of 32 first
+    padded = -(-width // 32) * 32
+    if max_disp > max(padded, DCVSMNetConfig().max_disp):
+        raise ValueError(f"{name} {max_disp} exceeds {what} ({width} px, {padded} padded): "
+                         "no disparity can be that large")

@@ -235,7 +235,7 @@ def score_image(protocol: Protocol, sample: StereoSample, data: dict, estimate: 
     whether the image counts in the set. estimate: float32 [H, W]; data: `load_sample`'s dict."""
     gt = data["disparity"]
     valid = gt > 0
-    counted = True
+    counted = bool(valid.any())  # an image without a ground-truth pixel says nothing: left out, and listed
     if protocol.in_range:
         in_range = valid & (gt < max_disp)
         # The authors' rule: skip images whose in-range share of the valid pixels is too small.

@@ -42,13 +42,16 @@ def atomic_output(path, mode: str = "wb"):
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
-    except BaseException:
+    except BaseException as error:
         if tmp is not None:
             with contextlib.suppress(FileNotFoundError):
                 os.unlink(tmp)
         for folder in created:  # a failed write leaves no folders behind; rmdir keeps any not empty
             with contextlib.suppress(OSError):
                 folder.rmdir()
+        if isinstance(error, OSError) and error.filename is None and error.errno is not None:
+            # A write's own error (a full disk, a file-size limit) names no file: name the output.
+            raise OSError(error.errno, error.strerror, str(path)) from error
         raise
 
 
@@ -77,6 +80,8 @@ def _umask() -> int:
 
 def _real_array(array, function: str) -> np.ndarray:
     """array as a numpy array of numbers (bool, int or float), or ValueError naming `function`."""
+    if hasattr(array, "detach"):  # a torch.Tensor, perhaps one that requires grad or lives on a GPU
+        array = array.detach().cpu().numpy()
     array = np.asarray(array)
     if not (np.issubdtype(array.dtype, np.number) or array.dtype == bool) or np.iscomplexobj(array):
         raise ValueError(f"{function} takes an array of real numbers, got dtype {array.dtype}")
@@ -125,7 +130,24 @@ def read_image(path) -> np.ndarray:
     return np.ascontiguousarray(image[:, :, ::-1])  # OpenCV decodes to BGR
 
 
-_PFM_HEADER = re.compile(rb"^(PF|Pf)\s+(\d+)\s+(\d+)\s+(\S+)(?=\s)")
+_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+
+
+def image_width(path) -> int:
+    """An image's width in pixels: from a PNG's header (its first 24 bytes) without decoding it, else
+    by decoding. Reads nothing else, so a benchmark's images are measured in well under a second."""
+    path = pathlib.Path(path)
+    try:
+        with open(path, "rb") as f:
+            head = f.read(24)
+    except OSError:
+        head = b""  # _decode says what is wrong with it
+    if head[:8] == _PNG_SIGNATURE and head[12:16] == b"IHDR":
+        return int.from_bytes(head[16:20], "big")
+    return _decode(path).shape[1]
+
+
+_PFM_HEADER = re.compile(rb"^(PF|Pf)\s+(\d{1,9})\s+(\d{1,9})\s+(\S+)(?=\s)")  # sizes: 9 digits at most
 _PFM_LINE_END = re.compile(rb"[ \t]*(\r\n|\n|\r)")
 
 
@@ -227,8 +249,9 @@ def read_npy(path) -> np.ndarray:
 
 
 def write_npy(path, array: np.ndarray) -> None:
+    array = _real_array(array, "write_npy")
     with atomic_output(path) as f:
-        np.save(f, np.asarray(array), allow_pickle=False)
+        np.save(f, array, allow_pickle=False)
 
 
 DISPARITY_READERS = {".pfm": read_pfm, ".png": read_kitti_disparity, ".npy": read_npy}

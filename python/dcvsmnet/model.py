@@ -56,6 +56,7 @@ class DCVSMNet(nn.Module):
 
     def forward(self, left: torch.Tensor, right: torch.Tensor):
         _check_images(left, right)
+        _check_against_weights(left, next(self.parameters()))
         if self.onednn and left.device.type == "cpu":  # oneDNN's 2-D convolutions prefer NHWC
             left, right = (t.contiguous(memory_format=torch.channels_last) for t in (left, right))
         features_left, features_right = self._features(left, right)
@@ -113,6 +114,23 @@ def check_size(name: str, value, multiple: int = 1) -> None:
         what = f"a positive multiple of {multiple}" if multiple > 1 else "a positive int"
         why = " (the network's stride; dcvsmnet.predict pads images to it)" if multiple == INPUT_STRIDE else ""
         raise ValueError(f"{name} must be {what}, got {value}{why}")
+
+
+def _check_against_weights(images: torch.Tensor, weight: torch.Tensor) -> None:
+    """Images on the weights' device, in their dtype unless autocast casts them; no 16-bit weights on
+    the CPU without autocast (its cost-volume kernels return float32, which the next convolution refuses)."""
+    if images.device != weight.device:
+        raise ValueError(f"the images are on {images.device} but the network's weights on {weight.device}: "
+                         "move one of them (model.to(device) or images.to(device))")
+    if torch.is_autocast_enabled(images.device.type):
+        return
+    if images.device.type == "cpu" and weight.dtype in (torch.float16, torch.bfloat16):
+        raise ValueError(f"a {str(weight.dtype).removeprefix('torch.')} network on the CPU: run it in float32 "
+                         "(model.float()), or use dcvsmnet.optimize_for_inference(model, dtype=torch.bfloat16)")
+    if images.dtype != weight.dtype:
+        raise ValueError(f"the images are {str(images.dtype).removeprefix('torch.')} but the network's weights "
+                         f"{str(weight.dtype).removeprefix('torch.')}: give images of the weights' dtype "
+                         "(dcvsmnet.predict does)")
 
 
 def _check_images(left: torch.Tensor, right: torch.Tensor) -> None:

@@ -32,8 +32,8 @@ import torch
 import torch.distributed as dist
 
 from . import io
-from .checkpoint import load_checkpoint, save_checkpoint
-from .config import DCVSMNetConfig
+from .checkpoint import STATE_FILE, load_checkpoint, save_checkpoint  # STATE_FILE: everything needed to resume
+from .config import DCVSMNetConfig, check_max_disp_fits
 from .datasets import kitti_layout, list_samples, load_sample
 from .evaluate import PROTOCOLS, crop_sample
 from .inference import normalize, parse_device, predict
@@ -42,7 +42,6 @@ from .metrics import bad_pixel_rate, d1_error, end_point_error, valid_mask
 from .model import INPUT_STRIDE, DCVSMNet, check_size, to_channels_last
 from .procedural import generate
 
-STATE_FILE = "train_state.pt"  # everything needed to resume
 BEST_FILE = "best.pt"  # the weights with the lowest validation EPE (our checkpoint format)
 FINAL_FILE = "final.pt"
 LOG_FILE = "log.jsonl"
@@ -144,6 +143,10 @@ class TrainConfig:
         if self.milestones is not None and not all(isinstance(m, int) and m > 0 for m in self.milestones):
             raise ValueError(f"milestones must be positive epochs, got {self.milestones!r}")
         DCVSMNetConfig(tuple(self.cost_volumes), self.max_disp)  # validates the variant
+        if self.crop is not None:
+            check_max_disp_fits(self.max_disp, self.crop[1], "max_disp", "the training crop's width")
+        if self.dataset not in FILE_DATASETS and self.roots:
+            raise ValueError(f"dataset {self.dataset!r} generates its scenes: it takes no root folder (--root)")
 
     @property
     def schedule(self) -> Schedule:
@@ -294,6 +297,8 @@ class Trainer:
         torch.manual_seed(config.seed)  # the same initial weights on every replica
         # A resumed run's weights come from its state: the --init file need not be there any more.
         resuming = config.resume and (self.output / STATE_FILE).is_file()
+        if config.init and not resuming and not pathlib.Path(config.init).is_file():
+            raise FileNotFoundError(f"init {config.init}: no such file")
         if config.init and not resuming:
             model = load_checkpoint(config.init, variant=DCVSMNetConfig(tuple(config.cost_volumes)),
                                     ops=config.ops, max_disp=config.max_disp)
@@ -552,7 +557,9 @@ class Trainer:
         if c.resume:
             self.load_state()
         else:  # a new run replaces none of an earlier one's files; every process looks, so that all stop
-            earlier = [name for name in RUN_FILES if (self.output / name).exists()]
+            # An empty log is of a run that stopped before its first log line: nothing to keep.
+            earlier = [name for name in RUN_FILES if (self.output / name).exists()
+                       and not (name == LOG_FILE and (self.output / name).stat().st_size == 0)]
             if earlier:
                 raise ValueError(f"{self.output} holds a run already ({', '.join(earlier)}): pass --resume to "
                                  "continue it or choose another --output-dir")
