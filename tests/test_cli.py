@@ -375,10 +375,10 @@ def test_export_writes_an_onnx_file_that_onnxruntime_runs(tmp_path, capsys):
     (["export", "--onnx", "x.onnx", "--height", "64", "--width", "128", "--max-disp", "1024"],
      "--max-disp 1024 exceeds the image width (128 px, 128 padded)"),
     (["train", "--dataset", "procedural", "--output-dir", "run", "--crop", "64x128", "--max-disp", "1024"] + ONE_STEP,
-     "max_disp 1024 exceeds the training crop's width (128 px, 128 padded)"),
+     "max_disp 1024 exceeds the generated scenes' width (128 px, 128 padded)"),
     (["train", "--dataset", "procedural", "--output-dir", "run", "--root", "data"] + ONE_STEP,
      "dataset 'procedural' generates its scenes: it takes no root folder (--root)"),
-    (["train", "--dataset", "procedural", "--output-dir", "run", "--init", "nope.pt", "--device", "cpu"],
+    (["train", "--dataset", "procedural", "--output-dir", "run", "--init", "nope.pt"] + ONE_STEP,
      "init nope.pt: no such file"),
 ])
 def test_export_and_train_errors_exit_2_with_one_line(tmp_path, capsys, monkeypatch, argv, message):

@@ -321,11 +321,22 @@ def test_forward_rejects_images_on_another_device():
         DCVSMNet(max_disp=32, ops="reference").eval()(x, x)
 
 
-def test_forward_under_autocast_takes_float32_images():
-    model = DCVSMNet(max_disp=32, ops="reference").eval()
+def test_forward_under_autocast_takes_float32_images_and_16_bit_weights():
+    # As the fast path runs its bfloat16 network: autocast casts the images and the cost volumes.
+    model = DCVSMNet(max_disp=32, ops="reference").eval().to(torch.bfloat16)
     x = torch.zeros(1, 3, 64, 128)
     with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16):
         assert model(x, x).shape == (1, 64, 128)
+
+
+def test_forward_runs_on_meta_and_in_data_parallel_replicas():
+    # Shape and FLOP counting runs on "meta", which has no autocast; DataParallel's replicas hold their
+    # weights as attributes, so that parameters() is empty.
+    meta = DCVSMNet(max_disp=32, ops="reference").eval().to("meta")
+    assert meta(*(torch.zeros(1, 3, 64, 128, device="meta"),) * 2).shape == (1, 64, 128)
+    replica = DCVSMNet(max_disp=32, ops="reference").eval()
+    replica.parameters = lambda recurse=True: iter(())
+    assert replica(torch.zeros(1, 3, 64, 128), torch.zeros(1, 3, 64, 128)).shape == (1, 64, 128)
 
 
 @pytest.mark.parametrize(

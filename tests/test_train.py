@@ -68,16 +68,23 @@ def test_a_new_run_replaces_no_files_and_a_bad_state_is_reported(tmp_path):
         train(TrainConfig("procedural", str(tmp_path), resume=True, **config))
 
 
-def test_a_run_refused_or_stopped_before_its_first_checkpoint_leaves_a_usable_folder(tmp_path):
+def test_a_run_refused_or_stopped_before_its_first_checkpoint_leaves_a_usable_folder(tmp_path, monkeypatch):
     with pytest.raises(ValueError, match="an epoch of 1 samples holds no full batch of 2"):
         train(TrainConfig("procedural", str(tmp_path), epoch_size=1, **TINY))
     assert list(tmp_path.iterdir()) == []  # so the corrected command may run there
     (tmp_path / LOG_FILE).write_text('{"step": 0}\n')  # a run killed before its first train_state.pt
     with pytest.raises(ValueError, match=f"no {STATE_FILE} in .*stopped before its first checkpoint; remove"):
         train(TrainConfig("procedural", str(tmp_path), resume=True, **TINY))
-    (tmp_path / LOG_FILE).write_text("")  # a run that failed before its first log line holds nothing to keep
+    (tmp_path / LOG_FILE).unlink()
+
+    def fails(self, batch):
+        raise RuntimeError("a corrupt scene")
+
+    with monkeypatch.context() as patch, pytest.raises(RuntimeError, match="a corrupt scene"):
+        patch.setattr(Trainer, "train_step", fails)  # a run that fails before its first log line
+        train(TrainConfig("procedural", str(tmp_path), max_steps=1, **TINY))
+    assert list(tmp_path.iterdir()) == []  # leaves no empty log, which would block the corrected command
     train(TrainConfig("procedural", str(tmp_path), max_steps=1, **TINY))
-    assert (tmp_path / STATE_FILE).is_file()
 
 
 def test_a_killed_run_resumes_to_the_same_losses(tmp_path, monkeypatch):

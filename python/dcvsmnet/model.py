@@ -56,7 +56,9 @@ class DCVSMNet(nn.Module):
 
     def forward(self, left: torch.Tensor, right: torch.Tensor):
         _check_images(left, right)
-        _check_against_weights(left, next(self.parameters()))
+        weight = next(self.parameters(), None)  # None in nn.DataParallel's replicas: their weights are attributes
+        if weight is not None:
+            _check_against_weights(left, weight)
         if self.onednn and left.device.type == "cpu":  # oneDNN's 2-D convolutions prefer NHWC
             left, right = (t.contiguous(memory_format=torch.channels_last) for t in (left, right))
         features_left, features_right = self._features(left, right)
@@ -122,8 +124,8 @@ def _check_against_weights(images: torch.Tensor, weight: torch.Tensor) -> None:
     if images.device != weight.device:
         raise ValueError(f"the images are on {images.device} but the network's weights on {weight.device}: "
                          "move one of them (model.to(device) or images.to(device))")
-    if torch.is_autocast_enabled(images.device.type):
-        return
+    if not torch.amp.is_autocast_available(images.device.type) or torch.is_autocast_enabled(images.device.type):
+        return  # autocast casts the images (and "meta", for counting shapes and FLOPs, has no autocast)
     if images.device.type == "cpu" and weight.dtype in (torch.float16, torch.bfloat16):
         raise ValueError(f"a {str(weight.dtype).removeprefix('torch.')} network on the CPU: run it in float32 "
                          "(model.float()), or use dcvsmnet.optimize_for_inference(model, dtype=torch.bfloat16)")

@@ -143,10 +143,10 @@ class TrainConfig:
         if self.milestones is not None and not all(isinstance(m, int) and m > 0 for m in self.milestones):
             raise ValueError(f"milestones must be positive epochs, got {self.milestones!r}")
         DCVSMNetConfig(tuple(self.cost_volumes), self.max_disp)  # validates the variant
-        if self.crop is not None:
-            check_max_disp_fits(self.max_disp, self.crop[1], "max_disp", "the training crop's width")
         if self.dataset not in FILE_DATASETS and self.roots:
             raise ValueError(f"dataset {self.dataset!r} generates its scenes: it takes no root folder (--root)")
+        if self.dataset not in FILE_DATASETS and self.crop is not None:  # a file's crop sees a wider image
+            check_max_disp_fits(self.max_disp, self.crop[1], "max_disp", "the generated scenes' width")
 
     @property
     def schedule(self) -> Schedule:
@@ -557,9 +557,7 @@ class Trainer:
         if c.resume:
             self.load_state()
         else:  # a new run replaces none of an earlier one's files; every process looks, so that all stop
-            # An empty log is of a run that stopped before its first log line: nothing to keep.
-            earlier = [name for name in RUN_FILES if (self.output / name).exists()
-                       and not (name == LOG_FILE and (self.output / name).stat().st_size == 0)]
+            earlier = [name for name in RUN_FILES if (self.output / name).exists()]
             if earlier:
                 raise ValueError(f"{self.output} holds a run already ({', '.join(earlier)}): pass --resume to "
                                  "continue it or choose another --output-dir")
@@ -567,6 +565,15 @@ class Trainer:
         if self.process.world_size > 1:
             torch.distributed.barrier()  # every process has looked before rank 0 starts the log
         self._rewrite_log()
+        try:
+            return self._train(steps)
+        except BaseException:
+            self._drop_empty_log()
+            raise
+
+    def _train(self, steps: int) -> dict:
+        """The epochs from where the run stands; steps: per epoch."""
+        c = self.config
         clock, samples = time.perf_counter(), 0
         deadline = time.monotonic() + 60 * c.max_minutes if c.max_minutes else math.inf
         while self.epoch < self.schedule.epochs:
@@ -622,6 +629,13 @@ class Trainer:
                 save_checkpoint(self.model, self.output / BEST_FILE, step=self.step, epoch=self.epoch, **metrics)
         if self.process.is_main:
             plot_curves(self.history, self.output / CURVES_FILE)
+
+    def _drop_empty_log(self) -> None:
+        """A run that fails before its first log line leaves no log, which would block the corrected
+        command (a killed one leaves it empty: --resume then says to remove it)."""
+        log = self.output / LOG_FILE
+        if self.process.is_main and not self.history and log.is_file() and log.stat().st_size == 0:
+            log.unlink()
 
     def _finish(self, stopped: bool) -> dict:
         summary = {"step": self.step, "epoch": self.epoch, "stopped_early": stopped}
