@@ -143,10 +143,11 @@ class TrainConfig:
         if self.milestones is not None and not all(isinstance(m, int) and m > 0 for m in self.milestones):
             raise ValueError(f"milestones must be positive epochs, got {self.milestones!r}")
         DCVSMNetConfig(tuple(self.cost_volumes), self.max_disp)  # validates the variant
-        if self.dataset not in FILE_DATASETS and self.roots:
-            raise ValueError(f"dataset {self.dataset!r} generates its scenes: it takes no root folder (--root)")
-        if self.dataset not in FILE_DATASETS and self.crop is not None:  # a file's crop sees a wider image
-            check_max_disp_fits(self.max_disp, self.crop[1], "max_disp", "the generated scenes' width")
+        if self.dataset not in FILE_DATASETS:  # generated scenes, of the crop's size (a file's crop sees wider)
+            if self.roots:
+                raise ValueError(f"dataset {self.dataset!r} generates its scenes: it takes no root folder (--root)")
+            if self.crop is not None:
+                check_max_disp_fits(self.max_disp, self.crop[1], "max_disp", "the generated scenes' width")
 
     @property
     def schedule(self) -> Schedule:
