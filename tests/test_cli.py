@@ -114,6 +114,21 @@ def test_infer_one_pair_each_format(tmp_path, capsys, suffix):
     assert io.read_image(tmp_path / "c.png").shape == (64, 96, 3)
 
 
+def test_infer_pads_with_zeros_or_replicated_edges(tmp_path, capsys):
+    left, right = write_pair(tmp_path / "l", height=50, width=90)  # padded to 64 x 96
+    maps = {}
+    for pad in ("zeros", "replicate"):
+        out = tmp_path / f"{pad}.npy"
+        code, _, err = run(["infer", str(left), str(right), "-o", str(out), "--pad", pad] + FAST, capsys)
+        assert code == 0, err
+        maps[pad] = np.load(out)
+    assert maps["zeros"].shape == maps["replicate"].shape == (50, 90)
+    assert not np.array_equal(maps["zeros"], maps["replicate"])
+    with pytest.raises(SystemExit) as stop:
+        main(["infer", str(left), str(right), "-o", str(tmp_path / "x.npy"), "--pad", "reflect"])
+    assert stop.value.code == 2 and "invalid choice: 'reflect'" in capsys.readouterr().err
+
+
 def test_infer_folders_matched_by_name_in_batches(tmp_path, capsys):
     import cv2
 
@@ -403,5 +418,5 @@ def test_export_without_onnx_says_how_to_install(tmp_path, capsys, monkeypatch):
     code, _, err = run(["export", "--onnx", str(tmp_path / "x.onnx"), "--height", "64", "--width", "128"], capsys)
     assert code == 2
     assert err.strip().splitlines() == ['dcvsm: error: ONNX export needs onnx and onnxscript, not installed: '
-                                        'pip install "dcvsmnet[onnx]"']
+                                        "pip install onnx onnxscript onnxruntime"]
     assert not (tmp_path / "x.onnx").exists()

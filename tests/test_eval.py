@@ -22,6 +22,7 @@ Image 2 (SceneFlow only): gt 200 but one column of 40: 64 in-range px of 6144 (<
 
 import csv
 import json
+import sys
 
 import numpy as np
 import pytest
@@ -195,6 +196,10 @@ def test_limit_model_and_prediction_checks(tmp_path):
         evaluate(stub, "kitti2012", tmp_path, "test")
     with pytest.raises(TypeError, match="predictor must be a DCVSMNet or a callable"):
         evaluate("model", "kitti2012", tmp_path)
+    with pytest.raises(ValueError, match="pad='replicate' is for a network; a callable predictor pads"):
+        evaluate(stub, "kitti2012", tmp_path, pad="replicate")
+    with pytest.raises(ValueError, match="pad must be one of zeros, replicate, got 'edge'"):
+        evaluate(stub, "kitti2012", tmp_path, pad="edge")
     with pytest.raises(ValueError, match="unknown dataset 'kitti'"):
         evaluate(stub, "kitti", tmp_path)
     with pytest.raises(ValueError, match="limit must be a positive int"):
@@ -247,7 +252,7 @@ def test_eval_command_end_to_end_with_the_stub(tmp_path, capsys, stub_model):
     assert json.loads(json_path.read_text())["images"] == 1
 
 
-def test_eval_command_runs_the_network(tmp_path, capsys):
+def test_eval_command_runs_the_network(tmp_path, capsys, monkeypatch):
     WRITERS["middlebury2014"](tmp_path / "data")
     code, out, err = run(["eval", "--dataset", "middlebury2014", "--root", str(tmp_path / "data"),
                           "-o", str(tmp_path), "--max-disp", "32", "--limit", "1"], capsys)
@@ -256,6 +261,15 @@ def test_eval_command_runs_the_network(tmp_path, capsys):
     assert summary["images"] == 1 and "the shipped weights" in summary["description"]
     assert all(v is not None and v >= 0 for v in summary["metrics"].values())
     assert "bad-2.0-noc" in out
+    module, pads = sys.modules["dcvsmnet.evaluate"], []  # the module, which the function of that name shadows
+    predict = module.predict
+    monkeypatch.setattr(module, "predict", lambda *a, pad: pads.append(pad) or predict(*a, pad=pad))
+    code, _, err = run(["eval", "--dataset", "middlebury2014", "--root", str(tmp_path / "data"), "-o", str(tmp_path),
+                        "--max-disp", "32", "--limit", "1", "--pad", "replicate", "--overwrite"], capsys)
+    assert code == 0, err
+    assert pads == ["replicate"]
+    replicated = json.loads(output_paths(tmp_path, "middlebury2014", "train")[1].read_text())
+    assert "cpu, replicate padding)" in replicated["description"]
 
 
 def eval_errors(tmp_path):

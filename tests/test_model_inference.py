@@ -1,4 +1,5 @@
-"""predict: normalisation, top/right padding to multiples of 32, cropping back, any size and batch."""
+"""predict: normalisation, top/right padding (zeros or replicated edges) to multiples of 32, cropping
+back, any size and batch."""
 
 from __future__ import annotations
 
@@ -32,8 +33,9 @@ def _pair(batch: int, h: int, w: int, seed: int = 0):
     return tuple(rng.integers(0, 256, (batch, h, w, 3), dtype=np.uint8) for _ in range(2))
 
 
-def _by_hand(model, left: np.ndarray, right: np.ndarray) -> torch.Tensor:
-    """The authors' KITTI test path written out: ToTensor, Normalize, zeros on top and right, crop."""
+def _by_hand(model, left: np.ndarray, right: np.ndarray, replicate: bool = False) -> torch.Tensor:
+    """The authors' KITTI test path written out: ToTensor, Normalize, zeros on top and right, crop;
+    or the top and right filled with copies of the first row and the last column."""
     b, h, w, _ = left.shape
     hp, wp = -(-h // 32) * 32, -(-w // 32) * 32
     canvases = []
@@ -41,6 +43,9 @@ def _by_hand(model, left: np.ndarray, right: np.ndarray) -> torch.Tensor:
         x = (torch.from_numpy(image).permute(0, 3, 1, 2).float() / 255 - MEAN) / STD
         canvas = torch.zeros(b, 3, hp, wp)
         canvas[:, :, hp - h:, :w] = x
+        if replicate:
+            canvas[:, :, :hp - h, :w] = x[:, :, :1, :]
+            canvas[:, :, :, w:] = canvas[:, :, :, w - 1:w]
         canvases.append(canvas)
     with torch.no_grad():
         return model.eval()(*canvases)[:, hp - h:, :w]
@@ -63,6 +68,15 @@ def test_predict_matches_the_padding_written_out(model):
     got = predict(model, torch.from_numpy(left), torch.from_numpy(right))
     assert isinstance(got, torch.Tensor) and got.shape == (2, 40, 70)
     assert torch.equal(got, expected)
+
+
+def test_replicate_padding_matches_the_edges_written_out(model):
+    left, right = _pair(1, 40, 70, seed=4)
+    got = predict(model, left, right, pad="replicate")
+    np.testing.assert_array_equal(got, _by_hand(model, left, right, replicate=True).numpy())
+    assert not np.array_equal(got, predict(model, left, right))  # the padding reaches the output
+    with pytest.raises(ValueError, match="pad must be one of zeros, replicate, got 'reflect'"):
+        predict(model, left, right, pad="reflect")
 
 
 def test_single_image_and_float_input_agree_with_a_batch_of_one(model):

@@ -176,6 +176,10 @@ def test_augmentation_keeps_range_and_views_differ():
     (dict(lr_gamma=0.0), r"lr_gamma must be in \(0, 1\]"),
     (dict(milestones=(0, 5)), "milestones must be positive epochs"),
     (dict(seed=-1), "seed must be an int in"),
+    (dict(first_scene=-8), "first_scene must be an int in"),
+    (dict(first_scene=2**39), "first_scene must be an int in"),
+    (dict(first_scene=True), "first_scene must be an int in"),
+    (dict(dataset="sceneflow", roots=("a",), first_scene=8), "first_scene picks generated scenes"),
     (dict(holdout_every=1), "holdout_every must be 0 or an int >= 2"),
     (dict(dataset="kitti", roots="/data/kitti"), "roots must be a tuple of folder paths"),
     (dict(dataset="sceneflow", roots=("a", "b")), "sceneflow takes one --root"),
@@ -224,6 +228,18 @@ def test_trains_on_a_sceneflow_layout(tmp_path, monkeypatch):
     validation = [r for r in log if "val_epe" in r]
     assert len(validation) == 1 and validation[0]["val_images"] == 1 and np.isfinite(validation[0]["val_epe"])
     assert seen == [(64, 128, 3)]
+
+
+def test_first_scene_moves_the_training_scenes_and_keeps_the_validation_scenes(tmp_path):
+    """A run from scene 4 (batch 2) trains first on what a run from scene 0 trains at its third step,
+    and validates on the same scenes: its best EPE compares with the earlier run's."""
+    from_zero = Trainer(TrainConfig("procedural", str(tmp_path / "a"), **TINY))
+    from_four = Trainer(TrainConfig("procedural", str(tmp_path / "b"), first_scene=4, **TINY))
+    third = [batch for _, batch in zip(range(3), from_zero.batches())][-1]
+    first = next(from_four.batches())
+    assert all(torch.equal(first[key], third[key]) for key in ("left", "right", "disparity"))
+    assert not torch.equal(first["left"], next(from_zero.batches())["left"])
+    assert from_zero.validate() == from_four.validate()
 
 
 def test_processes_share_each_batch_without_overlap():

@@ -28,7 +28,8 @@ from .config import DCVSMNetConfig, check_max_disp_fits
 from .datasets import DATASETS, SPLITS, check_calib_size, list_samples, read_calib
 from .depth import StereoGeometry, disparity_to_depth
 from .evaluate import evaluate, get_protocol, output_paths, require_ground_truth
-from .inference import parse_device, predict
+from .export import INSTALL_HINT as EXPORT_INSTALL_HINT
+from .inference import PADDINGS, parse_device, predict
 from .metrics import bad_pixel_rate, d1_error, end_point_error
 from .model import INPUT_STRIDE, DCVSMNet
 from .pretrained import has_pretrained, load_pretrained
@@ -122,6 +123,13 @@ def add_fast_options(parser: argparse.ArgumentParser) -> None:
                              "channels-last, CUDA graphs on the GPU, oneDNN on the CPU; same disparities up to rounding")
     parser.add_argument("--bf16", action="store_true", help="with --fast: bfloat16 convolutions (GPU, or a CPU "
                                                             "with AMX/avx512-bf16); much faster, less exact")
+
+
+def add_pad_option(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--pad", choices=PADDINGS, default="zeros",
+                        help="how images are padded to multiples of 32 at the top and right: zeros (the "
+                             "authors' test, the default) or replicate (edge pixels; better with the shipped "
+                             "weights on held-out generated scenes)")
 
 
 # ---- pictures ----------------------------------------------------------------------------------------
@@ -320,9 +328,10 @@ def infer(args) -> int:
         for start in range(0, len(pairs), args.batch_size):
             batch = images[start:start + args.batch_size]
             if len({im[0].shape for im in batch}) == 1:  # one size: one batched call
-                disparities = list(predict(model, np.stack([l for l, _ in batch]), np.stack([r for _, r in batch])))
+                disparities = list(predict(model, np.stack([l for l, _ in batch]), np.stack([r for _, r in batch]),
+                                           pad=args.pad))
             else:
-                disparities = [predict(model, l, r) for l, r in batch]
+                disparities = [predict(model, l, r, pad=args.pad) for l, r in batch]
             for disparity in disparities:
                 target = targets[written]
                 io.write_disparity(target, disparity if geometry is None else disparity_to_depth(disparity, geometry))
@@ -358,11 +367,11 @@ def evaluate_command(args) -> int:
     model = build_model(args)
     config = getattr(model, "config", None)  # None for a stand-in predictor (the tests' stub)
     weights = getattr(args, "weights", "a stand-in predictor")  # load_model says which weights it used
-    description = (f"DCVSMNet {config.name} ({weights}, {args.device}{', float16' if args.half else ''})"
-                   if config else None)
+    options = [args.device] + ["float16"] * args.half + [f"{args.pad} padding"] * (args.pad != "zeros")
+    description = f"DCVSMNet {config.name} ({weights}, {', '.join(options)})" if config else None
     result = evaluate(model, args.dataset, args.root, split, samples=samples, output_dir=args.output_dir,
                       max_disp=getattr(config, "max_disp", args.max_disp), progress=_progress(len(samples)),
-                      description=description)
+                      description=description, pad=args.pad)
     summary = result.summary
     left_out = f", {len(summary['images_left_out'])} left out" if summary["images_left_out"] else ""
     print(f"{args.dataset} {split}: {summary['images']} images{left_out}; {summary['averaging']}")
@@ -538,8 +547,8 @@ def train_command(args) -> int:
         checkpoint_every=args.checkpoint_every,
         log_every=args.log_every, max_steps=args.max_steps, max_minutes=args.max_minutes, bf16=args.bf16,
         channels_last=args.channels_last, compile=args.compile,
-        clip_grad=args.clip_grad, workers=args.workers, seed=args.seed, device=args.device, init=args.init,
-        resume=args.resume)
+        clip_grad=args.clip_grad, workers=args.workers, seed=args.seed, first_scene=args.first_scene,
+        device=args.device, init=args.init, resume=args.resume)
     summary = train(config)
     if int(os.environ.get("RANK", "0")) == 0:
         print(f"dcvsm train: {summary['step']} steps, epoch {summary['epoch']}; outputs in {args.output_dir}")
@@ -584,6 +593,9 @@ def add_train_parser(sub) -> None:
     p.add_argument("--clip-grad", type=float, help="clip the gradient norm to this value (default: no clipping)")
     p.add_argument("--workers", type=int, default=4, help="DataLoader workers (file datasets)")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--first-scene", type=int, default=0,
+                   help="procedural: index of the first training scene; to continue earlier runs on new "
+                        "scenes with the same validation scenes, pass the scenes they drew (steps x batch size)")
     p.add_argument("--device", help="cpu or cuda (default: cuda if available)")
     p.add_argument("--init", help="start from these weights (e.g. a SceneFlow model for KITTI)")
     p.add_argument("--resume", action="store_true", help="continue the run in --output-dir exactly")
@@ -620,6 +632,7 @@ def make_parser() -> argparse.ArgumentParser:
     depth.add_argument("--doffs", type=float, help="x-difference of the principal points in pixels (default 0)")
     add_model_options(p)
     add_fast_options(p)
+    add_pad_option(p)
     p.set_defaults(run=infer, wants_disparities=True)
 
     p = sub.add_parser("eval", help="the paper's metrics on a benchmark: a table, a per-image CSV, a summary JSON",
@@ -638,6 +651,7 @@ def make_parser() -> argparse.ArgumentParser:
     p.add_argument("--overwrite", action="store_true")
     add_model_options(p)
     add_fast_options(p)
+    add_pad_option(p)
     p.set_defaults(run=evaluate_command, wants_disparities=True)
 
     p = sub.add_parser("bench", help="time the network's forward at one size on this machine",
@@ -656,8 +670,8 @@ def make_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("export", help="write the network as an ONNX file for one input size",
                        description="Exports the network for a fixed input size with ONNX-friendly versions of the "
-                                   "fused ops (needs pip install \"dcvsmnet[onnx]\"). The file does no padding: "
-                                   "height and width must be multiples of 32.")
+                                   f"fused ops; it needs this package's [onnx] extra ({EXPORT_INSTALL_HINT}). "
+                                   "The file does no padding: height and width must be multiples of 32.")
     p.add_argument("--onnx", required=True, help="output .onnx file")
     p.add_argument("--height", type=int, required=True, help="input height, a multiple of 32")
     p.add_argument("--width", type=int, required=True, help="input width, a multiple of 32")

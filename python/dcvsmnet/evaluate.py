@@ -30,7 +30,7 @@ import torch
 
 from . import io
 from .datasets import DATASETS, StereoSample, list_samples, load_sample
-from .inference import predict
+from .inference import PADDINGS, predict
 from .metrics import bad_pixel_rate, d1_error, end_point_error
 
 REGIONS = ("all", "noc", "fg", "bg")
@@ -152,29 +152,34 @@ def require_ground_truth(samples: Sequence[StereoSample], dataset: str, split: s
                          f"(first: {missing[0]}); evaluate a split with ground truth")
 
 
-def _as_predictor(predictor) -> tuple[Callable, int | None]:
+def _as_predictor(predictor, pad: str = "zeros") -> tuple[Callable, int | None]:
+    if pad not in PADDINGS:
+        raise ValueError(f"pad must be one of {', '.join(PADDINGS)}, got {pad!r}")
     if isinstance(predictor, torch.nn.Module):
         config = getattr(predictor, "config", None)
-        return (lambda left, right: predict(predictor, left, right)), getattr(config, "max_disp", None)
+        return (lambda left, right: predict(predictor, left, right, pad=pad)), getattr(config, "max_disp", None)
     if not callable(predictor):
         raise TypeError(f"predictor must be a DCVSMNet or a callable (left, right) -> disparity, "
                          f"got {type(predictor).__name__}")
+    if pad != "zeros":
+        raise ValueError(f"pad={pad!r} is for a network; a callable predictor pads its images itself")
     return predictor, None
 
 
 def evaluate(predictor, dataset: str, root=None, split: str | None = None, *,
              samples: Sequence[StereoSample] | None = None, limit: int | None = None,
              output_dir=None, max_disp: int | None = None, progress: Callable[[str], None] | None = None,
-             description: str | None = None) -> Evaluation:
+             description: str | None = None, pad: str = "zeros") -> Evaluation:
     """Score `predictor` on `dataset` and (with output_dir) write the per-image CSV and summary JSON.
 
     root/split: where to list the samples (split defaults to the protocol's); or pass `samples`
     already listed. limit: the first N samples. max_disp: the range of in-range protocols
     (SceneFlow); default the model's, else 192. progress(name) is called after each image;
-    description goes into the summary (e.g. the model). Writes are atomic; existing files are replaced.
+    description goes into the summary (e.g. the model). pad: how `predict` pads a network's images
+    (`PADDINGS`; a callable predictor pads its own). Writes are atomic; existing files are replaced.
     """
     protocol = get_protocol(dataset)
-    predict_fn, model_max_disp = _as_predictor(predictor)
+    predict_fn, model_max_disp = _as_predictor(predictor, pad)
     split = protocol.split if split is None else split
     if max_disp is None:
         max_disp = model_max_disp or 192

@@ -1,4 +1,5 @@
-"""`predict`: disparity for images of any size, normalised and padded as the authors' KITTI test does."""
+"""`predict`: disparity for images of any size, normalised and padded as the authors' KITTI test does
+(or with the edge pixels repeated)."""
 
 from __future__ import annotations
 
@@ -13,6 +14,11 @@ from .model import INPUT_STRIDE, DCVSMNet
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 FLOAT_RANGE_SLACK = 0.05
+# How predict fills the rows above and the columns right of an image whose size is no multiple of 32.
+# "zeros" (0 after normalising) is the authors' KITTI test, and so reproduces their numbers;
+# "replicate" repeats the edge pixels: a network trained on whole crops has never seen a black band,
+# and with the shipped weights it scores better there (README, "Pretrained weights").
+PADDINGS = ("zeros", "replicate")
 
 
 def _as_batch(name: str, image) -> tuple[torch.Tensor, bool]:
@@ -70,17 +76,19 @@ def normalize(images: torch.Tensor) -> torch.Tensor:
 
 
 @torch.no_grad()
-def predict(model: DCVSMNet, left, right):
+def predict(model: DCVSMNet, left, right, *, pad: str = "zeros"):
     """Full-resolution disparity of a rectified stereo pair of any size.
 
     left, right: uint8 arrays or tensors [H, W, 3] or [B, H, W, 3] (as images are read), or floating
     tensors/arrays [3, H, W] or [B, 3, H, W] with values in [0, 1]. They are ImageNet-normalised,
-    zero-padded at the top and right to multiples of 32 (as the authors' KITTI test), run through
-    `model` in eval mode (its mode is restored after) and cropped back.
+    padded at the top and right to multiples of 32, run through `model` in eval mode (its mode is
+    restored after) and cropped back. pad: one of `PADDINGS`; "zeros" is the authors' KITTI test.
     Returns [H, W] or [B, H, W] float32: a numpy array for numpy input, else a tensor on left's device.
     """
     if not isinstance(model, torch.nn.Module) or next(model.parameters(), None) is None:
         raise ValueError(f"model must be a DCVSMNet (or one from optimize_for_inference), got {type(model).__name__}")
+    if pad not in PADDINGS:
+        raise ValueError(f"pad must be one of {', '.join(PADDINGS)}, got {pad!r}")
     lt, batched = _as_batch("left", left)
     rt, _ = _as_batch("right", right)
     if lt.shape != rt.shape:
@@ -88,8 +96,9 @@ def predict(model: DCVSMNet, left, right):
     h, w = lt.shape[-2:]
     pad_h, pad_w = -h % INPUT_STRIDE, -w % INPUT_STRIDE
     param = next(model.parameters())
-    # Pad after normalising: the padding is 0 in network units, as in their KITTI loader.
-    lt, rt = (F.pad(normalize(t.to(param.device)), (0, pad_w, pad_h, 0)) for t in (lt, rt))
+    # Pad after normalising: "zeros" is 0 in network units, as in their KITTI loader.
+    mode = "constant" if pad == "zeros" else pad
+    lt, rt = (F.pad(normalize(t.to(param.device)), (0, pad_w, pad_h, 0), mode=mode) for t in (lt, rt))
     was_training = model.training
     model.eval()
     try:

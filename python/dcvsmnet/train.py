@@ -65,11 +65,12 @@ SCHEDULES = {
 }
 FILE_DATASETS = ("sceneflow", "kitti")
 MAX_SEED = 2**20  # training and validation seeds of different runs stay apart (see _training_seed)
+MAX_FIRST_SCENE = 2**39  # leaves a run 2**39 scenes below _training_seed's 2**40 per seed
 # What a resumed run must share with the one it continues (epochs may grow; the rest is free). The
 # validation set too: the best checkpoint is chosen by comparing its EPE across calls.
 RUN_DEFINING = ("dataset", "roots", "cost_volumes", "max_disp", "lr", "milestones", "lr_gamma", "batch_size",
                 "crop", "epoch_size", "holdout_every", "val_size", "val_crop", "bf16", "channels_last", "clip_grad",
-                "seed", "ops", "init")
+                "seed", "first_scene", "ops", "init")
 
 
 @dataclass(frozen=True)
@@ -102,6 +103,10 @@ class TrainConfig:
     clip_grad: float | None = None  # max gradient norm; None: no clipping (the authors')
     workers: int = 4
     seed: int = 0
+    # procedural: the index of the first training scene. A run that continues earlier ones (--init)
+    # passes the number of scenes they drew, so that it trains on new scenes while its validation
+    # scenes (which depend on `seed` alone) stay theirs and its best EPE compares with theirs.
+    first_scene: int = 0
     device: str | None = None  # default: cuda if available
     ops: str = "ext"
     init: str | None = None  # weights to start from (e.g. a SceneFlow model for KITTI fine-tuning)
@@ -132,6 +137,11 @@ class TrainConfig:
             raise ValueError(f"workers must be >= 0, got {self.workers}")
         if isinstance(self.seed, bool) or not isinstance(self.seed, int) or not 0 <= self.seed < MAX_SEED:
             raise ValueError(f"seed must be an int in [0, {MAX_SEED}), got {self.seed!r}")
+        if isinstance(self.first_scene, bool) or not isinstance(self.first_scene, int) \
+                or not 0 <= self.first_scene < MAX_FIRST_SCENE:
+            raise ValueError(f"first_scene must be an int in [0, {MAX_FIRST_SCENE}), got {self.first_scene!r}")
+        if self.first_scene and self.dataset in FILE_DATASETS:
+            raise ValueError(f"first_scene picks generated scenes; dataset {self.dataset!r} reads files")
         if not isinstance(self.holdout_every, int) or self.holdout_every < 0 or self.holdout_every == 1:
             raise ValueError(f"holdout_every must be 0 or an int >= 2, got {self.holdout_every!r}")
         if self.epochs is not None:
@@ -381,7 +391,8 @@ class Trainer:
             epoch, patch_probability = self.epoch, self.schedule.occlusion_patch_probability  # fixed for the thread
 
             def batch_at(position):
-                numbers = scene_numbers(epoch * steps + position, c.batch_size, p.rank, p.world_size)
+                numbers = [c.first_scene + n
+                           for n in scene_numbers(epoch * steps + position, c.batch_size, p.rank, p.world_size)]
                 scene = generate([_training_seed(c.seed, n) for n in numbers], *c.crop, max_disp=c.max_disp,
                                  device=p.device)
                 return _augment_batch(scene, c.seed, epoch, numbers[0], patch_probability)
