@@ -51,7 +51,7 @@ setup(
     ext_modules=[extension()],
     entry_points={"console_scripts": ["dcvsm = dcvsmnet.cli:main"]},
     cmdclass={"build_ext": BuildExtension},
-    python_requires=">=3.9",
+    python_requires=">=3.10",  # torch 2.13 needs 3.10
     install_requires=["torch>=2.4", "numpy", "opencv-python-headless", "tqdm"],
     extras_require={
         "test": ["pytest", "pytest-benchmark", "hypothesis", "scikit-image", "onnx>=1.23", "onnxscript>=0.7",

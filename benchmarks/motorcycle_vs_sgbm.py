@@ -1,6 +1,6 @@
 """The shipped weights against OpenCV's StereoSGBM on the Middlebury Motorcycle pair that scikit-image ships.
 
-    python benchmarks/motorcycle_vs_sgbm.py [--json OUT.json] [--device cuda] [--pair PAIR.npz]
+    python benchmarks/motorcycle_vs_sgbm.py [--json OUT.json] [--device cuda] [--pair PAIR.npz] [--pad replicate]
 
 --pair reads the pair from an .npz with arrays left, right (uint8 [H, W, 3]) and gt (float [H, W]),
 for a machine without scikit-image's data (a GPU box without internet), written elsewhere with
@@ -10,7 +10,9 @@ The rule: every pixel with a finite ground truth > 0 counts, and a missing or in
 (SGBM's "no match") counts as wrong: its disparity is taken as 0, so its error is the ground truth.
 SGBM's parameters are the issue's: numDisparities 64, blockSize 5, P1 = 8*3*25, P2 = 32*3*25,
 uniquenessRatio 10, speckleWindowSize 100, speckleRange 2, disp12MaxDiff 1, 3-way mode. This pair is
-never used for training, tuning or model selection.
+never used for training, tuning or model selection. --pad: how `predict` pads the 500x741 pair to
+512x768 (default zeros, the authors' KITTI test; the README says why replicate's figure here does not
+count).
 """
 
 from __future__ import annotations
@@ -22,6 +24,7 @@ import time
 import numpy as np
 import torch
 
+from dcvsmnet.inference import PADDINGS
 from dcvsmnet.io import atomic_output
 
 
@@ -62,6 +65,7 @@ def main() -> None:
     parser.add_argument("--json", help="also write the rows here")
     parser.add_argument("--device", default="cpu", help="where the networks run (default: cpu); SGBM runs on the CPU")
     parser.add_argument("--pair", help="read the pair from this .npz instead of scikit-image's data")
+    parser.add_argument("--pad", choices=PADDINGS, default="zeros", help="predict's padding (default zeros)")
     args = parser.parse_args()
     try:
         device = torch.device(args.device)
@@ -78,9 +82,11 @@ def main() -> None:
         del precisions["bf16"]
     fast = {name: dcvsmnet.optimize_for_inference(model, dtype=dtype) for name, dtype in precisions.items()}
     where = "CPU" if device.type == "cpu" else torch.cuda.get_device_name(device)
-    methods = {"DCVSMNet, shipped weights (fp32)": lambda: dcvsmnet.predict(model, left, right)}
+    padding = "" if args.pad == "zeros" else f", {args.pad} padding"
+    methods = {f"DCVSMNet, shipped weights (fp32{padding})": lambda: dcvsmnet.predict(model, left, right, pad=args.pad)}
     for name, net in fast.items():
-        methods[f"DCVSMNet, fast path {name} ({where})"] = lambda net=net: dcvsmnet.predict(net, left, right)
+        methods[f"DCVSMNet, fast path {name} ({where}{padding})"] = \
+            lambda net=net: dcvsmnet.predict(net, left, right, pad=args.pad)
     try:
         import cv2  # noqa: F401  (a GPU box may lack OpenCV: the networks' rows still come)
         methods["OpenCV StereoSGBM (3-way, CPU)"] = lambda: sgbm(left, right)

@@ -74,10 +74,10 @@ def test_train_options_reach_the_run_configuration(tmp_path, monkeypatch):
     seen = []
     monkeypatch.setattr(training, "train", lambda config: seen.append(config) or {"step": 0, "epoch": 0})
     argv = ["train", "--dataset", "procedural", "--output-dir", str(tmp_path), "--device", "cpu"]
-    assert main(argv) == 0 and main(argv + ["--bf16", "--channels-last", "--compile"]) == 0
+    assert main(argv) == 0 and main(argv + ["--bf16", "--channels-last", "--compile", "--first-scene", "64"]) == 0
     plain, chosen = seen
-    assert (plain.bf16, plain.channels_last, plain.compile) == (False, False, False)
-    assert (chosen.bf16, chosen.channels_last, chosen.compile) == (True, True, True)
+    assert (plain.bf16, plain.channels_last, plain.compile, plain.first_scene) == (False, False, False, 0)
+    assert (chosen.bf16, chosen.channels_last, chosen.compile, chosen.first_scene) == (True, True, True, 64)
 
 
 def test_module_entry_point_runs_and_reports_errors_in_one_line(tmp_path):
@@ -418,5 +418,5 @@ def test_export_without_onnx_says_how_to_install(tmp_path, capsys, monkeypatch):
     code, _, err = run(["export", "--onnx", str(tmp_path / "x.onnx"), "--height", "64", "--width", "128"], capsys)
     assert code == 2
     assert err.strip().splitlines() == ['dcvsm: error: ONNX export needs onnx and onnxscript, not installed: '
-                                        "pip install onnx onnxscript onnxruntime"]
+                                        'pip install "onnx>=1.23" "onnxscript>=0.7" "onnxruntime>=1.32"']
     assert not (tmp_path / "x.onnx").exists()

@@ -270,6 +270,7 @@ def test_eval_command_runs_the_network(tmp_path, capsys, monkeypatch):
     assert pads == ["replicate"]
     replicated = json.loads(output_paths(tmp_path, "middlebury2014", "train")[1].read_text())
     assert "cpu, replicate padding)" in replicated["description"]
+    assert (summary["padding"], replicated["padding"]) == ("zeros", "replicate")
 
 
 def eval_errors(tmp_path):

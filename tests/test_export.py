@@ -260,7 +260,7 @@ def test_missing_onnx_says_how_to_install(tiny_model, tmp_path, monkeypatch, mod
     monkeypatch.setitem(sys.modules, module, None)  # makes `import <module>` raise ImportError
     with pytest.raises(OnnxUnavailableError, match=r'ONNX export needs .*' + named) as info:
         export_onnx(tiny_model, tmp_path / "m.onnx", H, W)
-    assert str(info.value).endswith("not installed: pip install onnx onnxscript onnxruntime")
+    assert str(info.value).endswith('not installed: pip install "onnx>=1.23" "onnxscript>=0.7" "onnxruntime>=1.32"')
     assert isinstance(info.value, ImportError)
     assert list(tmp_path.iterdir()) == []
 

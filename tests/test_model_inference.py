@@ -71,7 +71,7 @@ def test_predict_matches_the_padding_written_out(model):
 
 
 def test_replicate_padding_matches_the_edges_written_out(model):
-    left, right = _pair(1, 40, 70, seed=4)
+    left, right = _pair(2, 40, 70, seed=4)
     got = predict(model, left, right, pad="replicate")
     np.testing.assert_array_equal(got, _by_hand(model, left, right, replicate=True).numpy())
     assert not np.array_equal(got, predict(model, left, right))  # the padding reaches the output

@@ -122,14 +122,15 @@ def add_fast_options(parser: argparse.ArgumentParser) -> None:
                         help="the fast inference path (dcvsmnet.optimize_for_inference): BatchNorm folded, "
                              "channels-last, CUDA graphs on the GPU, oneDNN on the CPU; same disparities up to rounding")
     parser.add_argument("--bf16", action="store_true", help="with --fast: bfloat16 convolutions (GPU, or a CPU "
-                                                            "with AMX/avx512-bf16); much faster, less exact")
+                                                            "with AMX, AVX-512 BW/VL/DQ or AVX-NE-CONVERT); "
+                                                            "much faster, less exact")
 
 
 def add_pad_option(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--pad", choices=PADDINGS, default="zeros",
                         help="how images are padded to multiples of 32 at the top and right: zeros (the "
-                             "authors' test, the default) or replicate (edge pixels; better with the shipped "
-                             "weights on held-out generated scenes)")
+                             "authors' KITTI test, the default) or replicate (edge pixels; a little better with the "
+                             "shipped weights on held-out generated scenes)")
 
 
 # ---- pictures ----------------------------------------------------------------------------------------
@@ -595,7 +596,8 @@ def add_train_parser(sub) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--first-scene", type=int, default=0,
                    help="procedural: index of the first training scene; to continue earlier runs on new "
-                        "scenes with the same validation scenes, pass the scenes they drew (steps x batch size)")
+                        "scenes with the same validation scenes, pass where the furthest of them stopped "
+                        "(its --first-scene + steps x batch size)")
     p.add_argument("--device", help="cpu or cuda (default: cuda if available)")
     p.add_argument("--init", help="start from these weights (e.g. a SceneFlow model for KITTI)")
     p.add_argument("--resume", action="store_true", help="continue the run in --output-dir exactly")

@@ -218,7 +218,8 @@ def evaluate(predictor, dataset: str, root=None, split: str | None = None, *,
     summary = {"dataset": dataset, "split": split,
                "root": str(pathlib.Path(root).resolve()) if root is not None else None,
                **({"max_disp": max_disp} if protocol.in_range else {}),
-               "description": description, "seconds_per_image": seconds / len(samples), **summary}
+               "description": description, "padding": pad if isinstance(predictor, torch.nn.Module) else None,
+               "seconds_per_image": seconds / len(samples), **summary}
     result = Evaluation(summary, rows)
     if output_dir is not None:
         write_outputs(result, *output_paths(output_dir, dataset, split))

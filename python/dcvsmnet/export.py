@@ -31,7 +31,7 @@ from . import io
 from .backend import OpSet
 from .model import INPUT_STRIDE, DCVSMNet, check_size
 
-INSTALL_HINT = "pip install onnx onnxscript onnxruntime"
+INSTALL_HINT = 'pip install "onnx>=1.23" "onnxscript>=0.7" "onnxruntime>=1.32"'  # setup.py's onnx extra
 DEFAULT_OPSET = 18
 MIN_OPSET = 18  # the torch.export-based exporter writes opset 18 and later
 INPUT_NAMES = ("left", "right")

@@ -104,7 +104,8 @@ class TrainConfig:
     workers: int = 4
     seed: int = 0
     # procedural: the index of the first training scene. A run that continues earlier ones (--init)
-    # passes the number of scenes they drew, so that it trains on new scenes while its validation
+    # passes where the furthest of them stopped (its first_scene + steps x batch_size), so that it
+    # trains on new scenes while its validation
     # scenes (which depend on `seed` alone) stay theirs and its best EPE compares with theirs.
     first_scene: int = 0
     device: str | None = None  # default: cuda if available
