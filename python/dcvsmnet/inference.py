@@ -15,7 +15,7 @@ IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 FLOAT_RANGE_SLACK = 0.05
 # How predict fills the rows above and the columns right of an image whose size is no multiple of 32.
-# "zeros" (0 after normalising) is the authors' KITTI test, and so reproduces their numbers;
+# "zeros" (0 after normalising) is the authors' KITTI test, and so reproduces their KITTI numbers;
 # "replicate" repeats the edge pixels: a network trained on whole crops has never seen a flat band
 # (0 is the mean colour), and with the shipped weights it scores a little better on held-out generated
 # scenes (README, "Pretrained weights").

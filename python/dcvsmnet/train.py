@@ -105,8 +105,8 @@ class TrainConfig:
     seed: int = 0
     # procedural: the index of the first training scene. A run that continues earlier ones (--init)
     # passes where the furthest of them stopped (its first_scene + steps x batch_size), so that it
-    # trains on new scenes while its validation
-    # scenes (which depend on `seed` alone) stay theirs and its best EPE compares with theirs.
+    # trains on new scenes while its validation scenes (which depend on `seed` alone) stay theirs and
+    # its best EPE compares with theirs.
     first_scene: int = 0
     device: str | None = None  # default: cuda if available
     ops: str = "ext"
