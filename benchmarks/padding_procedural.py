@@ -16,7 +16,7 @@ import argparse
 import torch
 
 import dcvsmnet
-from dcvsmnet import procedural
+from dcvsmnet import bad_pixel_rate, end_point_error, procedural, valid_mask
 from dcvsmnet.inference import PADDINGS
 
 SEED = 7
@@ -41,13 +41,13 @@ def main() -> None:
         for i in range(args.scenes):
             scene = procedural.generate([procedural.dataset_seed(SEED, i)], height, width, device=args.device)
             gt = scene["disparity"][0]
-            counted = (gt > 0) & (gt < 192)
+            counted = valid_mask(gt)
             for pad in PADDINGS:
                 estimate = dcvsmnet.predict(model, scene["left"], scene["right"], pad=pad)[0]
-                error = (estimate - gt).abs()[counted]
                 # Per-scene means, averaged over the scenes (as the training log's validation).
-                sums[pad] += torch.stack([error.mean(), (error > 2).float().mean() * 100,
-                                          (error > 3).float().mean() * 100]).double().cpu()
+                sums[pad] += torch.stack([end_point_error(estimate, gt, counted),
+                                          100 * bad_pixel_rate(estimate, gt, counted, 2),
+                                          100 * bad_pixel_rate(estimate, gt, counted, 3)]).double().cpu()
         for pad, total in sums.items():
             epe, bad2, bad3 = (total / args.scenes).tolist()
             print(f"| {height}x{width} | {args.scenes} | {pad} | {epe:.3f} | {bad2:.2f} | {bad3:.2f} |", flush=True)

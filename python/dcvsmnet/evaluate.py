@@ -30,7 +30,7 @@ import torch
 
 from . import io
 from .datasets import DATASETS, StereoSample, list_samples, load_sample
-from .inference import PADDINGS, predict
+from .inference import check_padding, predict
 from .metrics import bad_pixel_rate, d1_error, end_point_error
 
 REGIONS = ("all", "noc", "fg", "bg")
@@ -153,8 +153,7 @@ def require_ground_truth(samples: Sequence[StereoSample], dataset: str, split: s
 
 
 def _as_predictor(predictor, pad: str = "zeros") -> tuple[Callable, int | None]:
-    if pad not in PADDINGS:
-        raise ValueError(f"pad must be one of {', '.join(PADDINGS)}, got {pad!r}")
+    check_padding(pad)  # before any image is read
     if isinstance(predictor, torch.nn.Module):
         config = getattr(predictor, "config", None)
         return (lambda left, right: predict(predictor, left, right, pad=pad)), getattr(config, "max_disp", None)

@@ -22,6 +22,11 @@ FLOAT_RANGE_SLACK = 0.05
 PADDINGS = ("zeros", "replicate")
 
 
+def check_padding(pad) -> None:
+    if pad not in PADDINGS:
+        raise ValueError(f"pad must be one of {', '.join(PADDINGS)}, got {pad!r}")
+
+
 def _as_batch(name: str, image) -> tuple[torch.Tensor, bool]:
     """uint8 [H, W, 3] / [B, H, W, 3], or floating [3, H, W] / [B, 3, H, W] in [0, 1]
     -> (float32 Tensor[B, 3, H, W] in [0, 1], whether a batch dimension was given)."""
@@ -88,8 +93,7 @@ def predict(model: DCVSMNet, left, right, *, pad: str = "zeros"):
     """
     if not isinstance(model, torch.nn.Module) or next(model.parameters(), None) is None:
         raise ValueError(f"model must be a DCVSMNet (or one from optimize_for_inference), got {type(model).__name__}")
-    if pad not in PADDINGS:
-        raise ValueError(f"pad must be one of {', '.join(PADDINGS)}, got {pad!r}")
+    check_padding(pad)
     lt, batched = _as_batch("left", left)
     rt, _ = _as_batch("right", right)
     if lt.shape != rt.shape:

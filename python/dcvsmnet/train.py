@@ -136,11 +136,10 @@ class TrainConfig:
             raise ValueError(f"clip_grad must be positive, got {self.clip_grad}")
         if self.workers < 0:
             raise ValueError(f"workers must be >= 0, got {self.workers}")
-        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or not 0 <= self.seed < MAX_SEED:
-            raise ValueError(f"seed must be an int in [0, {MAX_SEED}), got {self.seed!r}")
-        if isinstance(self.first_scene, bool) or not isinstance(self.first_scene, int) \
-                or not 0 <= self.first_scene < MAX_FIRST_SCENE:
-            raise ValueError(f"first_scene must be an int in [0, {MAX_FIRST_SCENE}), got {self.first_scene!r}")
+        for name, bound in (("seed", MAX_SEED), ("first_scene", MAX_FIRST_SCENE)):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or not 0 <= value < bound:
+                raise ValueError(f"{name} must be an int in [0, {bound}), got {value!r}")
         if self.first_scene and self.dataset in FILE_DATASETS:
             raise ValueError(f"first_scene picks generated scenes; dataset {self.dataset!r} reads files")
         if not isinstance(self.holdout_every, int) or self.holdout_every < 0 or self.holdout_every == 1:
