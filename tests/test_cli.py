@@ -124,6 +124,20 @@ def test_infer_pads_with_zeros_or_replicated_edges(tmp_path, capsys):
         maps[pad] = np.load(out)
     assert maps["zeros"].shape == maps["replicate"].shape == (50, 90)
     assert not np.array_equal(maps["zeros"], maps["replicate"])
+    # Two sizes in one batch go through predict one pair at a time: --pad must reach that branch too.
+    other_left, other_right = write_pair(tmp_path / "o", height=40, width=70, seed=1)
+    for side, (a, b) in (("L", (left, other_left)), ("R", (right, other_right))):
+        (tmp_path / side).mkdir()
+        (tmp_path / side / "a.png").hardlink_to(a)
+        (tmp_path / side / "b.png").hardlink_to(b)
+    code, _, err = run(["infer", str(tmp_path / "L"), str(tmp_path / "R"), "-o", str(tmp_path / "out"),
+                        "--format", "npy", "--batch-size", "2", "--pad", "replicate"] + FAST, capsys)
+    assert code == 0, err
+    np.testing.assert_array_equal(np.load(tmp_path / "out" / "a.npy"), maps["replicate"])
+    code, _, err = run(["infer", str(other_left), str(other_right), "-o", str(tmp_path / "b.npy"), "--pad",
+                        "replicate"] + FAST, capsys)
+    assert code == 0, err
+    np.testing.assert_array_equal(np.load(tmp_path / "out" / "b.npy"), np.load(tmp_path / "b.npy"))
     with pytest.raises(SystemExit) as stop:
         main(["infer", str(left), str(right), "-o", str(tmp_path / "x.npy"), "--pad", "reflect"])
     assert stop.value.code == 2 and "invalid choice: 'reflect'" in capsys.readouterr().err
