@@ -24,7 +24,7 @@ import time
 import numpy as np
 import torch
 
-from dcvsmnet.inference import PADDINGS
+from dcvsmnet.cli import add_pad_option
 from dcvsmnet.io import atomic_output
 
 
@@ -65,7 +65,7 @@ def main() -> None:
     parser.add_argument("--json", help="also write the rows here")
     parser.add_argument("--device", default="cpu", help="where the networks run (default: cpu); SGBM runs on the CPU")
     parser.add_argument("--pair", help="read the pair from this .npz instead of scikit-image's data")
-    parser.add_argument("--pad", choices=PADDINGS, default="zeros", help="predict's padding (default zeros)")
+    add_pad_option(parser)  # the same --pad as dcvsm infer and eval
     args = parser.parse_args()
     try:
         device = torch.device(args.device)
