@@ -9,8 +9,6 @@ cmake_minimum_required(VERSION 3.18)
 project(dcvsm_ext LANGUAGES CXX)
 
 option(DCVSM_CUDA "Build the CUDA kernels" OFF)
-set(CMAKE_CXX_STANDARD 17)
-set(CMAKE_CXX_STANDARD_REQUIRED ON)
 if(NOT CMAKE_BUILD_TYPE)
   set(CMAKE_BUILD_TYPE Release)
 endif()
@@ -18,7 +16,6 @@ endif()
 if(DCVSM_CUDA)
   enable_language(CUDA)
   set(CMAKE_CUDA_ARCHITECTURES "90-real;90-virtual")  # sm_90 (H100/H200) plus PTX
-  set(CMAKE_CUDA_STANDARD 17)
 endif()
 
 find_package(Torch REQUIRED)
@@ -39,6 +36,13 @@ message(STATUS "dcvsm_ext: CUDA kernels ${DCVSM_CUDA}")
 # Named _C like the Python extension, so `torch.ops.load_library` can load either.
 add_library(dcvsm_ext_C SHARED ${SOURCES})
 set_target_properties(dcvsm_ext_C PROPERTIES OUTPUT_NAME _C PREFIX "")
+# The C++ standard torch's own headers are written in (its imported target says: C++20 for torch 2.13).
+get_target_property(TORCH_CXX_STANDARD torch CXX_STANDARD)
+if(NOT TORCH_CXX_STANDARD)
+  set(TORCH_CXX_STANDARD 17)
+endif()
+set_target_properties(dcvsm_ext_C PROPERTIES CXX_STANDARD ${TORCH_CXX_STANDARD} CXX_STANDARD_REQUIRED ON
+  CUDA_STANDARD ${TORCH_CXX_STANDARD} CUDA_STANDARD_REQUIRED ON)
 # No FMA contraction: the volumes round like the reference loop, bit for bit (csrc/cpu/shifted_volume.h).
 target_compile_options(dcvsm_ext_C PRIVATE $<$<COMPILE_LANGUAGE:CXX>:-O3 -ffp-contract=off>
   $<$<COMPILE_LANGUAGE:CUDA>:-O3 --expt-relaxed-constexpr -D__CUDA_NO_HALF_OPERATORS__ -D__CUDA_NO_HALF_CONVERSIONS__

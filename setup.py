@@ -32,10 +32,11 @@ def extension():
     sources = sorted(glob.glob("csrc/*.cpp") + glob.glob("csrc/cpu/*.cpp"))
     # at::parallel_for is OpenMP in torch's CPU builds: without -fopenmp the extension's loops run serially.
     # No FMA contraction: the volumes round like the reference loop, bit for bit (csrc/cpu/shifted_volume.h).
-    cxx = ["-O3", "-fopenmp", "-std=c++17", "-ffp-contract=off"]
+    # No -std: cpp_extension adds the C++ standard torch's own headers are written in (C++20 for torch 2.13).
+    cxx = ["-O3", "-fopenmp", "-ffp-contract=off"]
     if not cuda:
         return CppExtension("dcvsm_ext._C", sources, extra_compile_args={"cxx": cxx}, extra_link_args=["-fopenmp"])
-    nvcc = ["-O3", "-std=c++17", "-gencode=arch=compute_90,code=sm_90",
+    nvcc = ["-O3", "-gencode=arch=compute_90,code=sm_90",
             "-gencode=arch=compute_90,code=compute_90"]
     return CUDAExtension("dcvsm_ext._C", sources + sorted(glob.glob("csrc/cuda/*.cu")),
                          extra_compile_args={"cxx": cxx, "nvcc": nvcc}, extra_link_args=["-fopenmp"])
