@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import torch
 
-from dcvsmnet import io
+from dcvsmnet import cli, io
 from dcvsmnet.cli import main
 
 # A small random-weight network keeps these fast: 64 disparities.
@@ -210,6 +210,8 @@ def user_errors(tmp_path):
         (["demo", "-o", str(tmp_path)], "dcvsm_demo.png is a folder"),
         (["demo", "-o", str(good), "--overwrite"], "left.png is a file, not a folder"),
         (["infer", str(tmp_path / "empty_a"), str(right), "-o", out], "not a file and a folder"),
+        (["infer", str(tmp_path / "empty_a"), str(tmp_path / "nope"), "-o", str(tmp_path / "o")],
+         "nope: no such folder"),
         (["infer", str(good), str(right), "-o", out, "--color", str(tmp_path / "c.jpg")], "the picture is a .png"),
         (["infer", str(good), str(right), "-o", str(tmp_path / "noext"), "--color", str(tmp_path / "c.png")],
          "noext names a folder"),
@@ -298,6 +300,52 @@ def test_a_failed_pair_is_named_and_the_outputs_before_it_kept(tmp_path, capsys,
     assert sorted(p.name for p in (tmp_path / "out").iterdir()) == ["000.pfm"]
 
 
+def test_images_are_read_one_batch_at_a_time_after_a_check_of_every_size(tmp_path, capsys, monkeypatch):
+    """A sequence needs the memory of one batch: the sizes are checked from the headers first, and an image
+    whose pixel data is corrupt (its header and end intact) stops the run at its pair, the outputs before
+    it kept."""
+    import cv2
+
+    for side in ("L", "R"):
+        (tmp_path / side).mkdir()
+        for i in range(3):
+            cv2.imwrite(str(tmp_path / side / f"{i:03d}.png"), np.full((64, 96, 3), 40 * i, np.uint8))
+    corrupt = tmp_path / "R" / "002.png"
+    data = bytearray(corrupt.read_bytes())
+    data[50:54] = b"\xff" * 4  # in the compressed pixels (IDAT), after the 33-byte header
+    corrupt.write_bytes(bytes(data))
+    read, held, most = io.read_image, [], []
+
+    def counted(path):
+        held.append(path)
+        most.append(len(held))
+        return read(path)
+
+    def predict_and_let_go(model, left, right, **kwargs):
+        held.clear()  # the batch's images are consumed
+        return real_predict(model, left, right, **kwargs)
+
+    real_predict = cli.predict
+    monkeypatch.setattr(io, "read_image", counted)
+    monkeypatch.setattr(cli, "predict", predict_and_let_go)
+    code, _, err = run(["infer", str(tmp_path / "L"), str(tmp_path / "R"), "-o", str(tmp_path / "out")] + FAST,
+                       capsys)
+    assert code == 2 and "stopped at pair 002.png (3 of 3); 2 outputs written" in err, err
+    assert err.strip().splitlines()[-1].endswith("002.png: not a readable image (corrupt, truncated or unknown format)")
+    assert max(most) == 2  # one pair at a time (batch size 1)
+    assert sorted(p.name for p in (tmp_path / "out").iterdir()) == ["000.pfm", "001.pfm"]
+
+
+def test_a_glob_over_folders_with_namesakes_is_refused(tmp_path, capsys):
+    for seq in ("A", "B"):
+        for side in ("left", "right"):
+            write_pair(tmp_path / seq / side)
+    code, _, err = run(["infer", str(tmp_path / "*" / "left" / "*.png"), str(tmp_path / "*" / "right" / "*.png"),
+                        "-o", str(tmp_path / "out")] + FAST, capsys)
+    assert code == 2 and "two images named left.png (" in err and "give one folder per side" in err, err
+    assert not (tmp_path / "out").exists()
+
+
 def test_out_of_memory_is_one_line(tmp_path, capsys, monkeypatch):
     import dcvsmnet.cli
 
@@ -375,6 +423,18 @@ def test_max_disp_applies_to_any_checkpoint(tmp_path):
     assert config("--checkpoint", str(tmp_path / "d64.pt"), "--max-disp", "96",
                   "--cost-volumes", "gwc,norm_correlation").max_disp == 96
     assert config("--max-disp", "64").max_disp == 64 and config().max_disp == 192  # the shipped weights
+
+
+def test_a_checkpoint_too_deep_for_kitti_png_is_named_as_such(tmp_path, capsys):
+    from dcvsmnet import DCVSMNet, save_checkpoint
+
+    save_checkpoint(DCVSMNet(max_disp=288), tmp_path / "d288.pt")
+    left, right = write_pair(tmp_path / "wide", width=320)
+    code, _, err = run(["infer", str(left), str(right), "-o", str(tmp_path / "o.png"),
+                        "--checkpoint", str(tmp_path / "d288.pt")], capsys)
+    assert code == 2 and err.strip().splitlines()[-1] == (
+        "dcvsm: error: the checkpoint's max_disp 288: a KITTI 16-bit .png holds disparities up to 255.996 px; "
+        "write .pfm or .npy"), err
 
 
 def test_export_writes_an_onnx_file_that_onnxruntime_runs(tmp_path, capsys):

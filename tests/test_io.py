@@ -1,5 +1,7 @@
 """Image and disparity files: round trips in the real formats, validation, atomic writes."""
 
+import os
+
 import numpy as np
 import pytest
 
@@ -173,7 +175,6 @@ def test_writers_take_tensors_that_require_grad(tmp_path):
 
 def test_a_write_error_names_the_output(tmp_path, monkeypatch):
     import errno
-    import os
 
     def full_disk(fd):
         raise OSError(errno.ENOSPC, "No space left on device")
@@ -184,17 +185,34 @@ def test_a_write_error_names_the_output(tmp_path, monkeypatch):
     assert list(tmp_path.iterdir()) == []
 
 
-def test_image_width_reads_a_png_header_and_decodes_anything_else(tmp_path):
+def test_image_size_reads_a_whole_png_header_and_decodes_anything_else(tmp_path):
     import cv2
 
     cv2.imwrite(str(tmp_path / "a.png"), np.zeros((5, 37, 3), np.uint8))
-    cv2.imwrite(str(tmp_path / "a.jpg"), np.zeros((5, 41, 3), np.uint8))
-    assert io.image_width(tmp_path / "a.png") == 37 and io.image_width(tmp_path / "a.jpg") == 41
+    cv2.imwrite(str(tmp_path / "a.jpg"), np.zeros((7, 41, 3), np.uint8))
+    assert io.image_size(tmp_path / "a.png") == (5, 37) and io.image_size(tmp_path / "a.jpg") == (7, 41)
+    (tmp_path / "cut.png").write_bytes((tmp_path / "a.png").read_bytes()[:-1])  # header intact, end cut off
     (tmp_path / "bad.png").write_bytes(b"\x89PNG\r\n\x1a\n")
-    with pytest.raises(io.UnreadableFileError, match="bad.png: not a readable image"):
-        io.image_width(tmp_path / "bad.png")
+    for name in ("cut.png", "bad.png"):
+        with pytest.raises(io.UnreadableFileError, match=f"{name}: not a readable image"):
+            io.image_size(tmp_path / name)
     with pytest.raises(io.UnreadableFileError, match="nope.png: no such file"):
-        io.image_width(tmp_path / "nope.png")
+        io.image_size(tmp_path / "nope.png")
+
+
+def test_a_folder_that_takes_no_file_is_named_as_the_output(tmp_path, monkeypatch):
+    """A read-only folder fails at the temporary file; the error names the output instead."""
+    import errno
+    import tempfile
+
+    def read_only(prefix, suffix, dir):
+        name = os.path.join(dir, prefix + "x1y2" + suffix)
+        raise OSError(errno.EROFS, os.strerror(errno.EROFS), name)
+
+    monkeypatch.setattr(tempfile, "mkstemp", read_only)
+    with pytest.raises(OSError, match=r"Read-only file system: '.*/out\.pfm'$"):
+        io.write_pfm(tmp_path / "out.pfm", np.ones((2, 2)))
+    assert list(tmp_path.iterdir()) == []
 
 
 def test_pfm_windows_line_ends_and_non_finite_scale(tmp_path):

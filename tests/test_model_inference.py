@@ -3,6 +3,8 @@ back, any size and batch."""
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 import pytest
 import torch
@@ -117,6 +119,7 @@ def test_predict_restores_train_mode(model):
         (np.zeros((32, 64, 3), np.uint8), np.zeros((32, 48, 3), np.uint8), "same shape"),
         (torch.zeros(32, 64, 3), torch.zeros(32, 64, 3), r"floating image must be \[3, H, W\]"),
         (np.zeros((32, 64, 3), np.int32), np.zeros((32, 64, 3), np.int32), "uint8 .* or floating"),
+        (np.zeros((32, 64, 3), object), np.zeros((32, 64, 3), object), r"uint8 .* or floating .*got object"),
         ([[0]], [[0]], "numpy array or a torch.Tensor"),
         (np.zeros((0, 64, 3), np.uint8), np.zeros((0, 64, 3), np.uint8), r"left is empty: \(0, 64, 3\)"),
         (torch.zeros(3, 32, 0), torch.zeros(3, 32, 0), "left is empty"),
@@ -128,6 +131,20 @@ def test_predict_restores_train_mode(model):
 def test_predict_rejects_bad_images(model, left, right, match):
     with pytest.raises(ValueError, match=match):
         predict(model, left, right)
+
+
+def test_predict_takes_read_only_and_big_endian_arrays(model):
+    """A memmap or np.frombuffer array is read-only, a file's floats may be big-endian: both are copied,
+    without torch's warning, and give the same disparity."""
+    rng = np.random.default_rng(0)
+    left, right = (rng.integers(0, 255, (32, 64, 3), dtype=np.uint8) for _ in range(2))
+    expected = predict(model, left, right)
+    read_only = [np.frombuffer(a.tobytes(), np.uint8).reshape(a.shape) for a in (left, right)]
+    big_endian = [(a.transpose(2, 0, 1) / 255).astype(">f4") for a in (left, right)]
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        np.testing.assert_array_equal(predict(model, *read_only), expected)
+        np.testing.assert_allclose(predict(model, *big_endian), expected, atol=1e-4)
 
 
 def test_predict_takes_floats_a_little_outside_0_1_and_needs_a_model(model):

@@ -237,9 +237,18 @@ def find_pairs(left: str, right: str) -> list[tuple[pathlib.Path, pathlib.Path]]
         return [(lp, rp)]
 
     def listing(spec: str, path: pathlib.Path) -> dict[str, pathlib.Path]:
+        if not path.is_dir() and not glob.has_magic(spec):
+            raise UsageError(f"{spec}: no such folder")
         files = sorted(path.iterdir()) if path.is_dir() else [pathlib.Path(f) for f in sorted(glob.glob(spec))]
+        by_name: dict[str, pathlib.Path] = {}
         # Links too, broken or not: a broken one is an error only where it has a namesake.
-        return {f.name: f for f in files if f.suffix.lower() in IMAGE_SUFFIXES and (f.is_file() or f.is_symlink())}
+        for f in files:
+            if f.suffix.lower() in IMAGE_SUFFIXES and (f.is_file() or f.is_symlink()):
+                if f.name in by_name:  # a glob over several folders: which one pairs with the other side?
+                    raise UsageError(f"{spec}: two images named {f.name} ({by_name[f.name]} and {f}); pairs "
+                                     "are matched by file name: give one folder per side")
+                by_name[f.name] = f
+        return by_name
 
     lefts, rights = listing(left, lp), listing(right, rp)
     pairs = [(lefts[name], rights[name]) for name in sorted(lefts.keys() & rights.keys())]
@@ -310,24 +319,27 @@ def infer(args) -> int:
     check_distinct(targets_and_picture, pairs)
 
     calib = read_calib(args.calib) if args.calib else None
-    images = []
+    # Every pair's sizes are checked before any work, from the files' headers: the images themselves are
+    # read one batch at a time, so that a long sequence needs no more memory than one batch.
+    sizes = []
     for lp, rp in pairs:
-        left, right = io.read_image(lp), io.read_image(rp)
-        if left.shape != right.shape:
-            raise UsageError(f"{lp} is {left.shape[1]}x{left.shape[0]} but {rp} is {right.shape[1]}x{right.shape[0]}")
+        size, right_size = io.image_size(lp), io.image_size(rp)
+        if size != right_size:
+            raise UsageError(f"{lp} is {size[1]}x{size[0]} but {rp} is {right_size[1]}x{right_size[0]}")
         if calib is not None:  # its focal length is in pixels of that resolution
-            check_calib_size(calib, args.calib, left, lp)
-        images.append((left, right))
-    check_max_disp(args, [left.shape[1] for left, _ in images])
+            check_calib_size(calib, args.calib, size, lp)
+        sizes.append(size)
+    check_max_disp(args, [width for _, width in sizes])
     model = build_model(args)
     max_disp = getattr(getattr(model, "config", None), "max_disp", 0)
     if targets[0].suffix.lower() == ".png" and max_disp > io.KITTI_MAX_DISPARITY:
-        raise UsageError(f"--max-disp {max_disp}: a KITTI 16-bit .png holds disparities up to "
+        named = "--max-disp" if args.max_disp is not None else "the checkpoint's max_disp"
+        raise UsageError(f"{named} {max_disp}: a KITTI 16-bit .png holds disparities up to "
                          f"{io.KITTI_MAX_DISPARITY:.3f} px; write .pfm or .npy")
     progress, written = _progress(len(pairs)), 0
     try:
         for start in range(0, len(pairs), args.batch_size):
-            batch = images[start:start + args.batch_size]
+            batch = [(io.read_image(lp), io.read_image(rp)) for lp, rp in pairs[start:start + args.batch_size]]
             if len({im[0].shape for im in batch}) == 1:  # one size: one batched call
                 disparities = list(predict(model, np.stack([l for l, _ in batch]), np.stack([r for _, r in batch]),
                                            pad=args.pad))
@@ -364,7 +376,7 @@ def evaluate_command(args) -> int:
     samples = list_samples(args.dataset, args.root, split)[:args.limit]
     require_ground_truth(samples, args.dataset, split)
     if args.max_disp is not None:
-        check_max_disp(args, [io.image_width(s.left) for s in samples])
+        check_max_disp(args, [io.image_size(s.left)[1] for s in samples])
     model = build_model(args)
     config = getattr(model, "config", None)  # None for a stand-in predictor (the tests' stub)
     weights = getattr(args, "weights", "a stand-in predictor")  # load_model says which weights it used

@@ -303,7 +303,7 @@ def load_sample(sample: StereoSample) -> dict:
         calib = read_calib(sample.extra["calib"])
         if "ndisp" in calib:
             out["ndisp"] = int(calib["ndisp"])
-        check_calib_size(calib, sample.extra["calib"], left, sample.left)
+        check_calib_size(calib, sample.extra["calib"], left.shape[:2], sample.left)
     return out
 
 
@@ -328,11 +328,11 @@ def read_calib(path) -> dict[str, float | str]:
     return values
 
 
-def check_calib_size(calib: dict, calib_path, image: np.ndarray, image_path) -> None:
-    """A calib.txt's width and height (when it has them) must be the image's."""
-    if {"width", "height"} <= calib.keys() and (int(calib["height"]), int(calib["width"])) != image.shape[:2]:
+def check_calib_size(calib: dict, calib_path, size: tuple[int, int], image_path) -> None:
+    """A calib.txt's width and height (when it has them) must be the image's (height, width) `size`."""
+    if {"width", "height"} <= calib.keys() and (int(calib["height"]), int(calib["width"])) != tuple(size):
         raise ValueError(f"{calib_path} gives {int(calib['width'])}x{int(calib['height'])} "
-                         f"but {image_path} is {_size(image)} (calib.txt of another resolution?)")
+                         f"but {image_path} is {size[1]}x{size[0]} (calib.txt of another resolution?)")
 
 
 def _read_map(path) -> np.ndarray:

@@ -30,7 +30,12 @@ def check_padding(pad) -> None:
 def _as_batch(name: str, image) -> tuple[torch.Tensor, bool]:
     """uint8 [H, W, 3] / [B, H, W, 3], or floating [3, H, W] / [B, 3, H, W] in [0, 1]
     -> (float32 Tensor[B, 3, H, W] in [0, 1], whether a batch dimension was given)."""
-    t = torch.from_numpy(np.ascontiguousarray(image)) if isinstance(image, np.ndarray) else image
+    if isinstance(image, np.ndarray):
+        if image.dtype.kind not in "biuf":  # torch.from_numpy's own error names no argument
+            raise ValueError(f"{name} must be uint8 (0..255) or floating (0..1), got {image.dtype}")
+        # torch takes arrays of native byte order only, and warns about read-only ones (a memmap): copy those.
+        image = np.require(image.astype(image.dtype.newbyteorder("="), copy=False), requirements=("C", "W"))
+    t = torch.from_numpy(image) if isinstance(image, np.ndarray) else image
     if not isinstance(t, torch.Tensor):
         raise ValueError(f"{name} must be a numpy array or a torch.Tensor, got {type(image).__name__}")
     if 0 in t.shape:

@@ -35,7 +35,10 @@ def atomic_output(path, mode: str = "wb"):
     tmp = None
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+        try:
+            fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+        except OSError as error:  # a read-only folder: name the output, not the temporary file
+            raise OSError(error.errno, error.strerror, str(path)) from error
         with os.fdopen(fd, mode) as f:
             os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes 0600; give the file the usual permissions
             yield f
@@ -131,20 +134,24 @@ def read_image(path) -> np.ndarray:
 
 
 _PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+_PNG_END = b"\x00\x00\x00\x00IEND\xaeB`\x82"  # the IEND chunk: the last 12 bytes of a whole PNG
 
 
-def image_width(path) -> int:
-    """An image's width in pixels: from a PNG's header (its first 24 bytes) without decoding it, else
-    by decoding. Reads nothing else, so a benchmark's images are measured in well under a second."""
+def image_size(path) -> tuple[int, int]:
+    """An image's (height, width) in pixels: from a PNG's header when the file ends as a whole PNG does,
+    without decoding it, else by decoding (which says what is wrong with a truncated or corrupt file).
+    Reads 36 bytes of a PNG, so that thousands of images are checked in well under a second."""
     path = pathlib.Path(path)
     try:
         with open(path, "rb") as f:
             head = f.read(24)
+            f.seek(max(f.seek(0, os.SEEK_END) - len(_PNG_END), 0))
+            tail = f.read()
     except OSError:
-        head = b""  # _decode says what is wrong with it
-    if head[:8] == _PNG_SIGNATURE and head[12:16] == b"IHDR":
-        return int.from_bytes(head[16:20], "big")
-    return _decode(path).shape[1]
+        head = tail = b""  # _decode says what is wrong with it
+    if head[:8] == _PNG_SIGNATURE and head[12:16] == b"IHDR" and tail == _PNG_END:
+        return int.from_bytes(head[20:24], "big"), int.from_bytes(head[16:20], "big")
+    return _decode(path).shape[:2]
 
 
 _PFM_HEADER = re.compile(rb"^(PF|Pf)\s+(\d{1,9})\s+(\d{1,9})\s+(\S+)(?=\s)")  # sizes: 9 digits at most
