@@ -2,6 +2,7 @@
 (eval and bench: tests/test_eval.py)."""
 
 import importlib
+import os
 import pathlib
 import subprocess
 import sys
@@ -334,6 +335,29 @@ def test_images_are_read_one_batch_at_a_time_after_a_check_of_every_size(tmp_pat
     assert err.strip().splitlines()[-1].endswith("002.png: not a readable image (corrupt, truncated or unknown format)")
     assert max(most) == 2  # one pair at a time (batch size 1)
     assert sorted(p.name for p in (tmp_path / "out").iterdir()) == ["000.pfm", "001.pfm"]
+
+
+def test_an_output_folder_that_takes_no_file_is_refused_before_any_work(tmp_path, capsys, monkeypatch):
+    """A read-only mount or an immutable folder (which os.access does not see as root): refused up front,
+    not after the work; the test stands in for it by refusing files in one folder."""
+    import errno
+    import tempfile
+
+    left, right = write_pair(tmp_path / "l")
+    (tmp_path / "ro").mkdir()
+    made = tempfile.TemporaryFile
+
+    def read_only_in_ro(*args, dir=None, **kwargs):
+        if pathlib.Path(dir) == tmp_path / "ro":
+            raise OSError(errno.EROFS, os.strerror(errno.EROFS))
+        return made(*args, dir=dir, **kwargs)
+
+    monkeypatch.setattr(tempfile, "TemporaryFile", read_only_in_ro)
+    monkeypatch.setattr(cli, "build_model", lambda args: pytest.fail("the model was built"))
+    for target in ("ro/o.pfm", "ro/new/o.pfm"):
+        code, _, err = run(["infer", str(left), str(right), "-o", str(tmp_path / target)], capsys)
+        assert code == 2 and err.strip().splitlines() == [
+            f"dcvsm: error: {tmp_path / target}: cannot write in {tmp_path / 'ro'} (Read-only file system)"], err
 
 
 def test_a_glob_over_folders_with_namesakes_is_refused(tmp_path, capsys):

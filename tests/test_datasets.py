@@ -352,9 +352,10 @@ def test_size_mismatches_and_corrupt_files(tmp_path):
         load_sample(str(first.left))
 
 
-def test_macos_dot_files_are_not_samples(tmp_path):
+def test_macos_dot_files_and_folders_are_not_samples(tmp_path):
     # Archives made on macOS put an AppleDouble "._<name>" beside every file; they were listed as samples.
     write_kitti(tmp_path / "kitti", 2015)
+    (tmp_path / "kitti" / "training" / "image_2" / "000009_10.png").mkdir()  # a folder named like a frame
     write_sceneflow(tmp_path / "sf")
     for path in list(tmp_path.rglob("*.p[nf][gm]")):
         (path.parent / f"._{path.name}").write_bytes(b"\x00\x05\x16\x07\x00\x02\x00\x00Mac OS X")

@@ -270,6 +270,11 @@ def test_eval_command_runs_the_network(tmp_path, capsys, monkeypatch):
     assert pads == ["replicate"]
     replicated = json.loads(output_paths(tmp_path, "middlebury2014", "train")[1].read_text())
     assert "cpu, replicate padding)" in replicated["description"]
+    code, _, err = run(["eval", "--dataset", "middlebury2014", "--root", str(tmp_path / "data"), "-o", str(tmp_path),
+                        "--max-disp", "32", "--limit", "1", "--fast", "--overwrite"], capsys)
+    assert code == 0, err
+    fast = json.loads(output_paths(tmp_path, "middlebury2014", "train")[1].read_text())
+    assert fast["description"].endswith(", cpu, fast path float32)"), fast["description"]
     assert (summary["padding"], replicated["padding"]) == ("zeros", "replicate")
 
 

@@ -348,6 +348,24 @@ def test_kitti_roots_that_repeat_images_or_leave_none_to_train_are_refused(tmp_p
         Trainer(TrainConfig("kitti", str(tmp_path / "run"), roots=(k15,)))
 
 
+def test_a_resumed_run_refuses_files_that_changed(tmp_path):
+    """The held-out images are chosen by position: an image added since the state was saved would move
+    them, and the best checkpoint would be chosen across two validation sets."""
+    import shutil
+
+    from test_datasets import write_kitti
+
+    write_kitti(tmp_path / "k15", 2015, count=2)
+    config = dict(TINY, max_disp=64, crop=(64, 96), batch_size=1, holdout_every=2, roots=(str(tmp_path / "k15"),))
+    train(TrainConfig("kitti", str(tmp_path / "run"), max_steps=1, **config))
+    assert train(TrainConfig("kitti", str(tmp_path / "run"), resume=True, max_steps=2, **config))["step"] == 2
+    shutil.rmtree(tmp_path / "k15")
+    write_kitti(tmp_path / "k15", 2015, count=3)
+    with pytest.raises(ValueError, match=r"--resume: the dataset's files changed since .*train_state.pt was saved "
+                                         r"\(1 training and 1 held-out images then, 1 and 2 now"):
+        train(TrainConfig("kitti", str(tmp_path / "run"), resume=True, max_steps=3, **config))
+
+
 def test_a_gpu_index_is_kept_and_refused_under_torchrun(monkeypatch):
     module, current = sys.modules["dcvsmnet.train"], []
     monkeypatch.setattr(module, "parse_device", lambda text: torch.device(text))  # no GPU needed here

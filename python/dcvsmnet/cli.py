@@ -16,6 +16,7 @@ import pathlib
 import platform
 import statistics
 import sys
+import tempfile
 import time
 
 import numpy as np
@@ -151,13 +152,19 @@ def write_png(path, rgb: np.ndarray) -> None:
 
 
 def check_writable(path: pathlib.Path, overwrite: bool) -> None:
-    """Refuses, before any work, an output that exists (without --overwrite), is a folder, or lies under
-    a file."""
+    """Refuses, before any work, an output that exists (without --overwrite), is a folder, lies under
+    a file, or whose folder takes no new file (read-only, no permission)."""
     if path.is_dir():
         raise UsageError(f"{path} is a folder")
     if path.exists() and not overwrite:
         raise UsageError(f"{path} exists (use --overwrite to replace it)")
     io.check_parent_folders(path)
+    folder = next(p for p in path.absolute().parents if p.exists())  # where the first new entry goes
+    try:  # a file made and removed: os.access cannot see a read-only mount or an immutable folder as root
+        with tempfile.TemporaryFile(dir=folder):
+            pass
+    except OSError as error:
+        raise UsageError(f"{path}: cannot write in {folder} ({error.strerror})") from None
 
 
 def check_distinct(outputs: list[pathlib.Path], pairs: list[tuple[pathlib.Path, pathlib.Path]]) -> None:
@@ -380,7 +387,9 @@ def evaluate_command(args) -> int:
     model = build_model(args)
     config = getattr(model, "config", None)  # None for a stand-in predictor (the tests' stub)
     weights = getattr(args, "weights", "a stand-in predictor")  # load_model says which weights it used
-    options = [args.device] + ["float16"] * args.half + [f"{args.pad} padding"] * (args.pad != "zeros")
+    dtype = fast_dtype(args)
+    precision = [f"fast path {str(dtype).removeprefix('torch.')}"] if dtype is not None else ["float16"] * args.half
+    options = [args.device] + precision + [f"{args.pad} padding"] * (args.pad != "zeros")
     description = f"DCVSMNet {config.name} ({weights}, {', '.join(options)})" if config else None
     result = evaluate(model, args.dataset, args.root, split, samples=samples, output_dir=args.output_dir,
                       max_disp=getattr(config, "max_disp", args.max_disp), progress=_progress(len(samples)),

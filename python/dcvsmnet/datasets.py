@@ -185,7 +185,7 @@ def _hidden(path: pathlib.Path) -> bool:
 
 def _kitti_samples(layout: _Layout, folder: pathlib.Path, split: str) -> list[StereoSample]:
     left_dir = folder / layout.left
-    lefts = sorted(p for p in left_dir.glob(KITTI_FRAME) if not _hidden(p))
+    lefts = sorted(p for p in left_dir.glob(KITTI_FRAME) if not _hidden(p) and p.is_file())
     if not lefts:
         raise ValueError(f"no samples: no {KITTI_FRAME} files in {left_dir}")
     samples = []

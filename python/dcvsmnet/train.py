@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import concurrent.futures
 import dataclasses
+import hashlib
 import json
 import math
 import os
@@ -25,6 +26,7 @@ import pathlib
 import random
 import sys
 import time
+import warnings
 from dataclasses import dataclass
 
 import numpy as np
@@ -338,6 +340,7 @@ class Trainer:
         if config.compile:
             # Compiled on the first step (minutes), again if the shapes change; validation stays eager.
             self.net = torch.compile(self.net)
+        self.data_files = None  # procedural data; for files, their counts and digest (_prepare_files)
         if config.dataset in FILE_DATASETS:
             self._prepare_files()
         # Where procedural batches are rendered ahead: one stream for the run (the caching allocator keeps
@@ -353,7 +356,11 @@ class Trainer:
         c = self.config
         if c.dataset == "sceneflow":
             train = list_samples("sceneflow", c.roots[0], "train")
-            self.val_samples = list_samples("sceneflow", c.roots[0], "test")
+            try:
+                self.val_samples = list_samples("sceneflow", c.roots[0], "test")
+            except ValueError as error:
+                raise ValueError(f"validation reads SceneFlow's TEST split, which {c.roots[0]} lacks "
+                                 f"({error})") from None
         else:
             samples = [s for root in c.roots for s in list_samples(kitti_layout(root), root, "train")]
             # A root named twice (or once as X, once as X/training) would train on held-out images.
@@ -374,6 +381,10 @@ class Trainer:
             raise ValueError(f"--crop {c.crop[0]}x{c.crop[1]} is larger than the {height}x{width} image "
                              f"{train[0].left}")
         self.train_set = FileTrainingSet(train, c.crop, c.seed, self.schedule.occlusion_patch_probability)
+        # Which files were trained on and held out: a resumed run must see the same (see load_state).
+        names = "\n".join(str(s.left) for s in train) + "\n\n" + "\n".join(str(s.left) for s in self.val_samples)
+        self.data_files = {"train": len(train), "val": len(self.val_samples),
+                           "digest": hashlib.sha256(names.encode()).hexdigest()}
 
     def steps_per_epoch(self) -> int:
         c = self.config
@@ -501,6 +512,7 @@ class Trainer:
             "scheduler": self.scheduler.state_dict(),
             "step": self.step, "epoch": self.epoch, "position": self.position,
             "best_epe": self.best_epe, "history": self.history, "pending_losses": self.pending_losses,
+            "data_files": self.data_files,
             "rng": {"torch": torch.get_rng_state(), "numpy": np.random.get_state(), "python": random.getstate(),
                     "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else None},
         }
@@ -520,7 +532,8 @@ class Trainer:
             state = torch.load(path, map_location="cpu", weights_only=False)  # RNG states are not tensors
         except Exception as exc:
             raise ValueError(f"--resume: cannot read {path}: {exc}") from exc
-        missing = sorted(self.state().keys() - (state.keys() if isinstance(state, dict) else set()))
+        optional = {"data_files"}  # states saved before it was added have none
+        missing = sorted(self.state().keys() - optional - (state.keys() if isinstance(state, dict) else set()))
         if missing:
             raise ValueError(f"--resume: {path} is not a training state (no {', '.join(missing)})")
         # A field added since that state was saved counts as its default (the run had it so).
@@ -531,6 +544,11 @@ class Trainer:
                   if _plain(saved.get(k)) != _plain(wanted[k])]
         if differ:
             raise ValueError(f"--resume: {path} is another run ({'; '.join(differ)})")
+        then, now = state.get("data_files"), self.data_files
+        if then is not None and then != now:  # the held-out images are chosen by position: they would move
+            raise ValueError(f"--resume: the dataset's files changed since {path} was saved ({then['train']} "
+                             f"training and {then['val']} held-out images then, {now['train']} and {now['val']} "
+                             "now, or other files): train into a new --output-dir")
         self.model.load_state_dict(state["model"])
         self.optimizer.load_state_dict(state["optimizer"])
         self.scheduler.load_state_dict(state["scheduler"])
@@ -618,7 +636,11 @@ class Trainer:
                     return self._finish(stopped=True)
             self.epoch += 1
             self.position = 0
-            self.scheduler.step()
+            with warnings.catch_warnings():
+                # A run resumed from a state saved after an epoch's last step steps the (loaded, right)
+                # schedule before its first update, which torch takes for a misordered call.
+                warnings.filterwarnings("ignore", r"Detected call of `lr_scheduler\.step\(\)` before", UserWarning)
+                self.scheduler.step()
             if self.epoch % c.val_every == 0 or self.epoch == self.schedule.epochs:
                 self._validate_and_keep_best()
             self.save_state()
