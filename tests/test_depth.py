@@ -75,6 +75,8 @@ def test_depth_rejects_bad_input():
         disparity_to_depth([1.0, 2.0], geometry)
     with pytest.raises(ValueError, match="StereoGeometry"):
         disparity_to_depth(np.zeros(3), (1.0, 1.0))
+    with pytest.raises(ValueError, match=r"masked array: fill it first, e.g. np.ma.filled\(disparity, np.nan\)"):
+        disparity_to_depth(np.ma.masked_array([1.0, 2.0], mask=[0, 1]), geometry)
 
 
 def test_geometry_from_a_middlebury_calib(tmp_path):

@@ -73,7 +73,9 @@ def test_parameter_counts(upstream):
 #   AMD's EPYCs round otherwise, so the check is skipped there: on an AVX2-only one the reference ops
 #   are 1.1 px off at those 144 pixels and up to 1.9e-3 px off in train mode (measured 2026-12-17); on
 #   an AVX512 one (avx512_bf16, 2026-12-20) 1.1 px at the same 144 pixels, 1.3e-4 px (train full) and
-#   2.9e-4 px (train quarter), the capability torch reports being the same "AVX512" as Intel's. The
+#   2.9e-4 px (train quarter), the capability torch reports being the same "AVX512" as Intel's; there
+#   the fused ops are 3.3 px off at those pixels (2026-12-21: the pixel's 2nd to 4th costs lie within
+#   2 ulp, ties in float32 at 0.2023409605, and each rounding picks another second). The
 #   fused volumes sum each group's channels in order, as torch does for most elements, but torch's
 #   reduction changes order on the tail of each slice (an internal, machine-dependent blocking), so they
 #   differ by an ulp on a few elements; measured on AVX512: eval 2.3e-5 px, train full 5.3e-5 px, train

@@ -129,6 +129,9 @@ def test_metrics_by_hand_per_image_then_mean():
     assert bad_pixel_rate(est, gt, mask, 2.0).item() == pytest.approx((1 / 3 + 1) / 2)
     assert bad_pixel_rate(est, gt, mask, 3.0).item() == pytest.approx((1 / 3 + 1) / 2)
     assert end_point_error(est[0], gt[0], mask[0]).item() == pytest.approx(2.0)  # [H, W] input
+    numpy = [t.numpy() for t in (est, gt, mask)]  # as predict returns for numpy images
+    assert end_point_error(*numpy).item() == end_point_error(est, gt, mask).item()
+    assert d1_error(numpy[0], numpy[1], valid_mask(numpy[1])).item() == d1_error(est, gt, mask).item()
 
 
 def test_a_nan_estimate_counts_as_wrong():
@@ -158,3 +161,5 @@ def test_metrics_reject_bad_arguments():
         end_point_error(torch.ones(1, 4, 4), torch.ones(1, 4, 5), torch.ones(1, 4, 4, dtype=torch.bool))
     with pytest.raises(ValueError, match="bool"):
         d1_error(torch.ones(1, 4, 4), torch.ones(1, 4, 4), torch.ones(1, 4, 4))
+    with pytest.raises(ValueError, match="gt must be a torch.Tensor or a numpy array, got list"):
+        bad_pixel_rate(torch.ones(1, 4), [[1.0] * 4], torch.ones(1, 4, dtype=torch.bool), 2.0)

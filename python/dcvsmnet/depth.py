@@ -61,6 +61,8 @@ def disparity_to_depth(disparity, geometry: StereoGeometry):
     disparity is not finite there is no depth: NaN."""
     if not isinstance(geometry, StereoGeometry):
         raise ValueError(f"geometry must be a StereoGeometry, got {type(geometry).__name__}")
+    if isinstance(disparity, np.ma.MaskedArray):  # np.where would read the values behind the mask
+        raise ValueError("disparity is a masked array: fill it first, e.g. np.ma.filled(disparity, np.nan)")
     if isinstance(disparity, np.ndarray):
         if not np.issubdtype(disparity.dtype, np.floating):
             raise ValueError(f"disparity must be a floating array, got {disparity.dtype}")

@@ -1,7 +1,8 @@
 """Evaluation metrics, per image over its valid pixels as the authors compute them, then the mean
 over the images of the batch. Rates are fractions (0..1), not percent.
 
-est, gt: Tensor[B, H, W] (or [H, W]); mask: bool Tensor of the same shape, usually `valid_mask(gt)`.
+est, gt: Tensor[B, H, W] (or [H, W]); mask: bool Tensor of the same shape, usually `valid_mask(gt)`
+(numpy arrays are taken too; the result is a 0-d tensor either way).
 Images whose mask is empty are left out of the mean; NaN if all are (the authors' scripts return 0).
 Their scripts also leave out images with under 10 % of their valid pixels in range: that is a rule of
 the evaluation protocol, applied by `dcvsmnet.evaluate`, not here. Results are in est's dtype, at
@@ -11,6 +12,7 @@ comparison) and makes the EPE NaN.
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 
 
@@ -21,6 +23,7 @@ def valid_mask(gt: torch.Tensor, max_disp: int = 192) -> torch.Tensor:
 
 @torch.no_grad()
 def _per_image_mean(est, gt, mask, error_fn) -> torch.Tensor:
+    est, gt, mask = (_as_tensor(name, a) for name, a in (("est", est), ("gt", gt), ("mask", mask)))
     if not (est.shape == gt.shape == mask.shape) or est.dim() not in (2, 3):
         raise ValueError(f"est, gt and mask must share one [B, H, W] or [H, W] shape, got "
                          f"{tuple(est.shape)}, {tuple(gt.shape)}, {tuple(mask.shape)}")
@@ -31,6 +34,14 @@ def _per_image_mean(est, gt, mask, error_fn) -> torch.Tensor:
     dtype = torch.promote_types(est.dtype, torch.float32)
     values = [error_fn(e[m], g[m]).to(dtype).mean() for e, g, m in zip(est, gt, mask) if m.any()]
     return torch.stack(values).mean() if values else est.new_tensor(float("nan"), dtype=dtype)
+
+
+def _as_tensor(name: str, array) -> torch.Tensor:
+    if isinstance(array, np.ndarray):
+        return torch.from_numpy(np.asarray(array, array.dtype.newbyteorder("=")))
+    if not isinstance(array, torch.Tensor):
+        raise ValueError(f"{name} must be a torch.Tensor or a numpy array, got {type(array).__name__}")
+    return array
 
 
 def end_point_error(est, gt, mask) -> torch.Tensor:
