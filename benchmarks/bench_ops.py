@@ -66,3 +66,17 @@ def test_forward_backward(benchmark, rounds, op, device, impl):
     out, grads = benchmark.pedantic(synchronized(step, device), rounds=rounds, warmup_rounds=1)
     check(out, op, device)
     assert all(torch.isfinite(g).all() for g in grads)
+
+
+@pytest.mark.parametrize("memory", ["fresh", "touched"])
+def test_first_touch_cpu(benchmark, rounds, memory):
+    """Why the CPU ops ask for huge pages for large outputs (csrc/cpu/cpu_utils.h): filling a fresh
+    float32 tensor of the gwc volume's size (its pages faulted in 4 KiB at a time) against filling one
+    already touched. Compare with gwc_volume's own forward in the same run."""
+    s = KITTI_SHAPES["gwc_volume"]
+    numel = s["b"] * s["g"] * s["d"] * s["h"] * s["w"]
+    benchmark.group = f"first touch of {numel * 4 / 1e6:.0f} MB cpu"
+    touched = torch.zeros(numel)
+    fill = (lambda: torch.empty(numel).fill_(1)) if memory == "fresh" else (lambda: touched.fill_(1))
+    out = benchmark.pedantic(fill, rounds=rounds, warmup_rounds=1)
+    assert out.numel() == numel and out[-1].item() == 1
