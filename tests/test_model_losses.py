@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 import pytest
 import torch
@@ -132,6 +134,10 @@ def test_metrics_by_hand_per_image_then_mean():
     numpy = [t.numpy() for t in (est, gt, mask)]  # as predict returns for numpy images
     assert end_point_error(*numpy).item() == end_point_error(est, gt, mask).item()
     assert d1_error(numpy[0], numpy[1], valid_mask(numpy[1])).item() == d1_error(est, gt, mask).item()
+    read_only_big_endian = np.frombuffer(numpy[0].astype(">f4").tobytes(), ">f4").reshape(numpy[0].shape)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # torch warns of a read-only array
+        assert bad_pixel_rate(read_only_big_endian, numpy[1], numpy[2], 2.0).item() == pytest.approx((1 / 3 + 1) / 2)
 
 
 def test_a_nan_estimate_counts_as_wrong():

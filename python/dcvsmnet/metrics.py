@@ -38,7 +38,9 @@ def _per_image_mean(est, gt, mask, error_fn) -> torch.Tensor:
 
 def _as_tensor(name: str, array) -> torch.Tensor:
     if isinstance(array, np.ndarray):
-        return torch.from_numpy(np.asarray(array, array.dtype.newbyteorder("=")))
+        # Native byte order and writable, as torch.from_numpy wants (else an error, or a warning).
+        return torch.from_numpy(np.require(array.astype(array.dtype.newbyteorder("="), copy=False),
+                                           requirements=("W",)))
     if not isinstance(array, torch.Tensor):
         raise ValueError(f"{name} must be a torch.Tensor or a numpy array, got {type(array).__name__}")
     return array
