@@ -328,15 +328,15 @@ def infer(args) -> int:
     calib = read_calib(args.calib) if args.calib else None
     # Every pair's sizes are checked before any work, from the files' headers: the images themselves are
     # read one batch at a time, so that a long sequence needs no more memory than one batch.
-    sizes = []
+    widths = []
     for lp, rp in pairs:
         size, right_size = io.image_size(lp), io.image_size(rp)
         if size != right_size:
             raise UsageError(f"{lp} is {size[1]}x{size[0]} but {rp} is {right_size[1]}x{right_size[0]}")
         if calib is not None:  # its focal length is in pixels of that resolution
             check_calib_size(calib, args.calib, size, lp)
-        sizes.append(size)
-    check_max_disp(args, [width for _, width in sizes])
+        widths.append(size[1])
+    check_max_disp(args, widths)
     model = build_model(args)
     max_disp = getattr(getattr(model, "config", None), "max_disp", 0)
     if targets[0].suffix.lower() == ".png" and max_disp > io.KITTI_MAX_DISPARITY:
@@ -387,8 +387,8 @@ def evaluate_command(args) -> int:
     model = build_model(args)
     config = getattr(model, "config", None)  # None for a stand-in predictor (the tests' stub)
     weights = getattr(args, "weights", "a stand-in predictor")  # load_model says which weights it used
-    dtype = fast_dtype(args)
-    precision = [f"fast path {str(dtype).removeprefix('torch.')}"] if dtype is not None else ["float16"] * args.half
+    # The fast path's precision as built (FastDCVSMNet.dtype), not worked out again from the options.
+    precision = [f"fast path {str(model.dtype).removeprefix('torch.')}"] if args.fast else ["float16"] * args.half
     options = [args.device] + precision + [f"{args.pad} padding"] * (args.pad != "zeros")
     description = f"DCVSMNet {config.name} ({weights}, {', '.join(options)})" if config else None
     result = evaluate(model, args.dataset, args.root, split, samples=samples, output_dir=args.output_dir,

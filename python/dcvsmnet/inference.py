@@ -9,6 +9,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from . import io
 from .model import INPUT_STRIDE, DCVSMNet
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
@@ -33,8 +34,7 @@ def _as_batch(name: str, image) -> tuple[torch.Tensor, bool]:
     if isinstance(image, np.ndarray):
         if image.dtype.kind not in "biuf":  # torch.from_numpy's own error names no argument
             raise ValueError(f"{name} must be uint8 (0..255) or floating (0..1), got {image.dtype}")
-        # torch takes arrays of native byte order only, and warns about read-only ones (a memmap): copy those.
-        image = np.require(image.astype(image.dtype.newbyteorder("="), copy=False), requirements=("C", "W"))
+        image = io.torch_ready(image)
     t = torch.from_numpy(image) if isinstance(image, np.ndarray) else image
     if not isinstance(t, torch.Tensor):
         raise ValueError(f"{name} must be a numpy array or a torch.Tensor, got {type(image).__name__}")

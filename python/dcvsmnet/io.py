@@ -93,6 +93,12 @@ def _real_array(array, function: str) -> np.ndarray:
     return array
 
 
+def torch_ready(array: np.ndarray) -> np.ndarray:
+    """array, or a copy in native byte order, C-contiguous and writable: what torch.from_numpy takes
+    without an error (big-endian data) or a warning (read-only: a memmap, np.frombuffer)."""
+    return np.require(array.astype(array.dtype.newbyteorder("="), copy=False), requirements=("C", "W"))
+
+
 def _read_bytes(path) -> bytes:
     path = pathlib.Path(path)
     if path.is_dir():

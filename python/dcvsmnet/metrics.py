@@ -15,6 +15,8 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from . import io
+
 
 def valid_mask(gt: torch.Tensor, max_disp: int = 192) -> torch.Tensor:
     """Pixels with a ground truth inside the range: 0 < gt < max_disp."""
@@ -38,9 +40,7 @@ def _per_image_mean(est, gt, mask, error_fn) -> torch.Tensor:
 
 def _as_tensor(name: str, array) -> torch.Tensor:
     if isinstance(array, np.ndarray):
-        # Native byte order and writable, as torch.from_numpy wants (else an error, or a warning).
-        return torch.from_numpy(np.require(array.astype(array.dtype.newbyteorder("="), copy=False),
-                                           requirements=("W",)))
+        return torch.from_numpy(io.torch_ready(array))
     if not isinstance(array, torch.Tensor):
         raise ValueError(f"{name} must be a torch.Tensor or a numpy array, got {type(array).__name__}")
     return array
