@@ -6,6 +6,8 @@ wrong type or dtype, `ValueError` for a wrong shape or value, each naming the ar
 
 from __future__ import annotations
 
+import numbers
+
 import torch
 
 _FLOAT_DTYPES_CPU = (torch.float32, torch.float64)
@@ -32,7 +34,7 @@ def check_same(name_a: str, a: torch.Tensor, name_b: str, b: torch.Tensor) -> No
 
 
 def check_positive_int(name: str, value) -> None:
-    if isinstance(value, bool) or not isinstance(value, int):
+    if isinstance(value, bool) or not isinstance(value, numbers.Integral):  # numpy's integers are Integral
         raise TypeError(f"{name} must be an int, got {type(value).__name__}")
     if value < 1:
         raise ValueError(f"{name} must be >= 1, got {value}")
@@ -103,7 +105,7 @@ def check_slope(negative_slope, dtype: torch.dtype) -> None:
     """None, 0 (ReLU) or a slope > 0 in the normal range of the kernels' arithmetic (float32, or
     float64 for float64 x): outside it the slope would round to 0 (taken for ReLU) or to inf."""
     if negative_slope is not None:
-        if isinstance(negative_slope, bool) or not isinstance(negative_slope, (int, float)):
+        if isinstance(negative_slope, bool) or not isinstance(negative_slope, numbers.Real):
             raise TypeError(f"negative_slope must be a float or None, got {type(negative_slope).__name__}")
         if not negative_slope >= 0:  # the backward reads the sign of the input from the output
             raise ValueError(f"negative_slope must be >= 0, got {negative_slope}")

@@ -182,22 +182,29 @@ def _(x, bias, residual, negative_slope):
 def _epilogue_setup(ctx, inputs, output):
     _, _, residual, negative_slope = inputs
     ctx.negative_slope, ctx.has_residual = negative_slope, residual is not None
-    ctx.save_for_backward(output if negative_slope is not None else None)
+    ctx.save_for_backward(_activation_passes(output, negative_slope))
 
 
-def _activation_backward(grad, out, negative_slope):
-    """The gradient through F.relu (slope 0) or F.leaky_relu, from the output: with a slope >= 0 it is > 0
-    exactly where the activation's input is. At NaN, as torch: relu passes the gradient, leaky_relu scales it."""
+def _activation_passes(out, negative_slope):
+    """Where the activation passed its input on (None without one), from the output: with a slope >= 0 it
+    is > 0 exactly where the input is. At NaN, as torch: relu passes the gradient, leaky_relu scales it.
+    A bool mask, not the output, is saved: a quarter of the memory, and the output may be changed in place
+    (`out += skip`, as after F.leaky_relu, which saves its input)."""
+    if negative_slope is None:
+        return None
+    return ~(out <= 0) if negative_slope == 0 else out > 0
+
+
+def _activation_backward(grad, passes, negative_slope):
+    """The gradient through F.relu (slope 0) or F.leaky_relu, given `_activation_passes`."""
     if negative_slope is None:
         return grad
-    if negative_slope == 0:
-        return torch.where(out <= 0, torch.zeros_like(grad), grad)
-    return torch.where(out > 0, grad, grad * negative_slope)
+    return torch.where(passes, grad, grad * negative_slope if negative_slope else torch.zeros_like(grad))
 
 
 def _epilogue_backward(ctx, grad):
-    (out,) = ctx.saved_tensors
-    grad = _activation_backward(grad, out, ctx.negative_slope)
+    (passes,) = ctx.saved_tensors
+    grad = _activation_backward(grad, passes, ctx.negative_slope)
     grad_bias = grad.sum(dim=[0, *range(2, grad.dim())])
     return grad, grad_bias, grad if ctx.has_residual else None, None
 
@@ -214,13 +221,13 @@ def _(x, weight, bias, residual, negative_slope, dilation):
 def _winograd_setup(ctx, inputs, output):
     x, weight, _, residual, negative_slope, dilation = inputs
     ctx.negative_slope, ctx.has_residual, ctx.dilation = negative_slope, residual is not None, dilation
-    ctx.save_for_backward(x, weight, output if negative_slope is not None else None)
+    ctx.save_for_backward(x, weight, _activation_passes(output, negative_slope))
 
 
 def _winograd_backward(ctx, grad):
     # The activation's mask as in conv_epilogue's backward, then PyTorch's own convolution backward.
-    x, weight, out = ctx.saved_tensors
-    grad = _activation_backward(grad, out, ctx.negative_slope)
+    x, weight, passes = ctx.saved_tensors
+    grad = _activation_backward(grad, passes, ctx.negative_slope)
     d = min(ctx.dilation, max(*x.shape[-2:], 1))  # as the kernel: beyond max(H, W) it reaches only padding
     if grad.numel() == 0 or x.numel() == 0:  # aten's backward refuses empty images
         grad_x, grad_weight = torch.zeros_like(x), torch.zeros_like(weight)

@@ -3,7 +3,8 @@
 Each computes the same numbers as its namesake in `dcvsm_ext.reference` (up to float rounding), in one
 pass and without a Python loop, with a fused backward (conv_epilogue's backward is an element-wise
 mask and a sum, in torch ops). They work under autograd, torch.compile (fullgraph) and
-torch.library.opcheck. CPU: float32 and float64; CUDA: also float16 and bfloat16.
+torch.library.opcheck. CPU: float32 and float64; CUDA: also float16 and bfloat16. The ops are not on
+autocast's lists: under CPU autocast pass float32 (`x.float()`); bfloat16 is refused there, not cast.
 """
 
 from __future__ import annotations
@@ -63,7 +64,9 @@ def topk_regression(cost: torch.Tensor, k: int = 2) -> torch.Tensor:
     """Soft regression over the k largest costs of each pixel (disparity samples 0..D-1).
 
     cost: Tensor[B, D, H, W]; 1 <= k <= D -> Tensor[B, 1, H, W]. Among equal costs the smaller
-    disparity is taken first.
+    disparity is taken first. The raw op, torch.ops.dcvsm_ext.topk_regression, also returns the k
+    disparities chosen and their softmax weights; neither carries a gradient (a loss on the weights
+    needs torch ops: torch.topk, then softmax).
     """
     _checks.check_topk(cost, k)
     return _ops.topk_regression(cost, k)[0]

@@ -63,6 +63,19 @@ def test_bad_input_is_rejected_with_a_clear_message(impl, op, args, error, messa
     assert message in str(info.value)
 
 
+@pytest.mark.parametrize("impl", IMPLS)
+def test_numpy_numbers_count_as_python_numbers(impl):
+    """A max_disp or slope computed with numpy (np.int64, np.float32) is taken as its Python value."""
+    import numpy as np
+
+    assert torch.equal(impl.gwc_volume(L, R, np.int64(4), np.int32(2)), impl.gwc_volume(L, R, 4, 2))
+    assert torch.equal(impl.topk_regression(L, np.int64(2)), impl.topk_regression(L, 2))
+    bias = torch.zeros(8)
+    assert torch.equal(impl.conv_epilogue(L, bias, None, np.float32(0.25)), impl.conv_epilogue(L, bias, None, 0.25))
+    with pytest.raises(TypeError, match="max_disp must be an int, got bool"):
+        impl.gwc_volume(L, R, np.bool_(True), 2)
+
+
 def test_max_disp_larger_than_width_is_valid():
     for impl in (dcvsm_ext, reference):
         assert impl.gwc_volume(L, R, 10, 2).shape == (1, 2, 10, 4, 6)

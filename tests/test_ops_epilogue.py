@@ -129,6 +129,30 @@ def test_gradcheck(device, slope, with_residual):
 
 
 @pytest.mark.parametrize("device", devices())
+@pytest.mark.parametrize("slope", [None, 0.0, 0.1])
+@pytest.mark.parametrize("op", ["conv_epilogue", "conv3x3_winograd"])
+def test_the_output_may_be_changed_in_place(device, slope, op):
+    """`out += skip` after the fused op, as after a convolution and F.leaky_relu (which saves its input,
+    not its output): autograd neither refuses it (a saved output, an output that is a view) nor gets a
+    gradient other than the reference's without the in-place add."""
+    x, bias, skip = inputs((2, 4, 5, 6), torch.float64, device, 3, "channels_last")
+    weight = torch.randn(4, 4, 3, 3, dtype=torch.float64, generator=torch.Generator().manual_seed(4)).to(device)
+    leaves = [t.requires_grad_(True) for t in (x, weight, bias)]
+
+    def forward(impl, in_place):
+        args = (x, weight, bias) if op == "conv3x3_winograd" else (x, bias)
+        out = getattr(impl, op)(*args, None, slope)
+        out = out.add_(skip) if in_place else out + skip
+        return torch.autograd.grad((out * out).sum(), leaves, allow_unused=True)
+
+    for ours, theirs in zip(forward(dcvsm_ext, True), forward(reference, False)):
+        if theirs is None:  # conv_epilogue takes no weight
+            assert ours is None
+        else:
+            torch.testing.assert_close(ours, theirs)
+
+
+@pytest.mark.parametrize("device", devices())
 @pytest.mark.parametrize("layout", ["contiguous", "channels_last", "strided"])
 def test_opcheck(device, layout):
     x, bias, residual = inputs((2, 3, 4, 5), torch.float64, device, 2, layout)

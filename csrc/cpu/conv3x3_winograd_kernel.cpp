@@ -129,7 +129,8 @@ at::Tensor conv3x3_winograd(const at::Tensor& x_in, const at::Tensor& weight_in,
   const Geometry g = geometry("conv3x3_winograd", x_in, weight_in, bias_in, residual_in, negative_slope, dilation);
   const int64_t N = g.N, C = g.C, K = g.K, H = g.H, W = g.W;
   const auto nhwc = at::MemoryFormat::ChannelsLast;
-  auto out = cpu::empty_output({N, H, W, K}, x_in.options()).permute({0, 3, 1, 2});  // NCHW, channels-last
+  // Allocated channels-last, not as a permuted NHWC tensor: a view would refuse in-place ops under autograd.
+  auto out = cpu::empty_output({N, K, H, W}, x_in.options().memory_format(nhwc));
   if (out.numel() == 0) return out;
   const auto x = x_in.contiguous(nhwc), weight = weight_in.contiguous(), bias = bias_in.contiguous();
   const auto residual = residual_in.has_value() ? residual_in->contiguous(nhwc) : at::Tensor();

@@ -20,8 +20,8 @@ void for_each_row(const at::Tensor& t, Fn fn) {
 }
 
 // Returns features / (||features||_2 over channels + eps) and the norms [B, 1, H, W]. One pass of
-// torch's own norm and division: the same roundings as the reference, so the volume matches it bit
-// for bit (see shifted_volume.h); it is a small part of the op's time.
+// torch's own norm and division: the same normalised features as the reference, bit for bit (the
+// volume's sums then differ as shifted_volume.h says); it is a small part of the op's time.
 std::tuple<at::Tensor, at::Tensor> normalize(const at::Tensor& features) {
   auto norms = at::linalg_vector_norm(features, 2, {1}, /*keepdim=*/true);
   return {features / (norms + kEps), norms};

@@ -79,10 +79,11 @@ DCVSM_SIMD_CLONES void volume_row_block(Rows<scalar_t> rows, int64_t d0, int64_t
 
 // cost(l, r) -> contribution of one channel; each sum is divided by `divisor`. The sums run over the
 // channels in order, one rounding per product and per addition (the build turns off FMA contraction),
-// and end in a division, as torch's mean does: the result is bit-identical to the reference loop in
-// float32 too, which the authors' random-weight checkpoint, near top-k ties, needs (at the network's
-// sizes: at some small ones torch's mean reduces in another order). Both layouts go through here, so
-// they give the same bits. Disparity d's row is out_row + d * disp_stride.
+// and end in a division, as torch's mean does. In float32 most elements equal the reference loop's bit
+// for bit; where torch's mean sums a slice's tail in another order (its vectorised reduction), some
+// differ by an ulp or so (under 2 % at C = 320, 20 groups, W = 312), no further from float64 than the
+// reference. Both layouts go through here, so they give the same bits. Disparity d's row is
+// out_row + d * disp_stride.
 template <typename scalar_t, typename Cost>
 void volume_rows(Rows<scalar_t> rows, int64_t disparities, scalar_t* out_row, int64_t disp_stride, scalar_t divisor,
                  Cost cost) {
