@@ -1,5 +1,7 @@
 """Depth from disparity: the formula, the invalid pixels, the calib.txt reader, `dcvsm infer` with depth."""
 
+import warnings
+
 import numpy as np
 import pytest
 import torch
@@ -41,6 +43,17 @@ def test_depth_of_a_tensor_keeps_its_type():
     depth = disparity_to_depth(disparity, geometry)
     assert isinstance(depth, torch.Tensor) and depth.dtype == torch.float64
     assert depth[0].item() == 50.0 and torch.isnan(depth[1:]).all()
+
+
+def test_a_disparity_near_zero_has_no_depth_rather_than_an_infinite_one():
+    geometry = StereoGeometry(focal=700.0, baseline=0.5)
+    disparity = np.array([1e-45, np.inf, 2.0], dtype=np.float32)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # numpy's "overflow encountered in divide" too
+        depth = disparity_to_depth(disparity, geometry)
+    assert np.isnan(depth[:2]).all() and depth[2] == 175.0
+    tensor = disparity_to_depth(torch.from_numpy(disparity), geometry)
+    assert torch.isnan(tensor[:2]).all() and tensor[2].item() == 175.0
 
 
 @pytest.mark.parametrize("kwargs, match", [

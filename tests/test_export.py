@@ -240,8 +240,9 @@ def test_bad_model_and_paths(tiny_model, tmp_path):
         export_onnx(torch.nn.Linear(2, 2), tmp_path / "m.onnx", H, W)
     with pytest.raises(ValueError, match="opset must be >= 18"):  # a compiled DCVSMNet passes the model check
         export_onnx(torch.compile(tiny_model), tmp_path / "m.onnx", H, W, opset=17)
-    with pytest.raises(ValueError, match="the folder .*missing does not exist"):
-        export_onnx(tiny_model, tmp_path / "missing" / "m.onnx", H, W)
+    (tmp_path / "a file").write_text("")
+    with pytest.raises(ValueError, match="a file is a file, not a folder"):
+        export_onnx(tiny_model, tmp_path / "a file" / "m.onnx", H, W)
     with pytest.raises(ValueError, match="is a directory"):
         export_onnx(tiny_model, tmp_path, H, W)
     with pytest.raises(ValueError, match="path must be a str or os.PathLike, got int"):
@@ -284,6 +285,38 @@ def test_failed_check_keeps_the_old_file(tiny_model, tmp_path, monkeypatch):
         export_onnx(tiny_model, target, H, W)
     assert target.read_bytes() == b"previous export"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["m.onnx"]  # no temporary file left
+
+
+def _identity_model(onnx, opset: int):
+    value = onnx.helper.make_tensor_value_info("x", onnx.TensorProto.FLOAT, [1])
+    output = onnx.helper.make_tensor_value_info("disparity", onnx.TensorProto.FLOAT, [1])
+    graph = onnx.helper.make_graph([onnx.helper.make_node("Identity", ["x"], ["disparity"])], "identity",
+                                   [value], [output])
+    return onnx.helper.make_model(graph, opset_imports=[onnx.helper.make_opsetid("", opset)])
+
+
+def test_export_makes_missing_folders(tiny_model, tmp_path, monkeypatch):
+    onnx = pytest.importorskip("onnx")
+    monkeypatch.setattr(torch.onnx, "export", lambda *args, **kwargs: _FakeProgram(_identity_model(onnx, 18)))
+    target = tmp_path / "new" / "folder" / "m.onnx"
+    assert export_onnx(tiny_model, target, H, W) == target and onnx.load(target).graph.name == "identity"
+
+
+def test_a_file_onnxruntime_cannot_load_is_not_written(tiny_model, tmp_path, monkeypatch):
+    """onnx knows newer opsets than onnxruntime runs: such a file would pass onnx's checker unrun."""
+    onnx = pytest.importorskip("onnx")
+    onnxruntime = pytest.importorskip("onnxruntime")
+    with pytest.raises(ValueError, match=f"opset 99: onnxruntime {onnxruntime.__version__} cannot load the "
+                                         r"exported file \(.*\); choose an older opset"):
+        export.check_onnxruntime_loads(_identity_model(onnx, 99).SerializeToString(), 99)
+    export.check_onnxruntime_loads(_identity_model(onnx, 18).SerializeToString(), 18)
+    broken = _identity_model(onnx, 18)
+    broken.graph.node[0].op_type = "NoSuchOperator"  # passes neither: an operator no runtime has
+    monkeypatch.setattr(onnx.checker, "check_model", lambda *args, **kwargs: None)
+    monkeypatch.setattr(torch.onnx, "export", lambda *args, **kwargs: _FakeProgram(broken))
+    with pytest.raises(ValueError, match="opset 18: onnxruntime .* cannot load the exported file"):
+        export_onnx(tiny_model, tmp_path / "m.onnx", H, W)
+    assert list(tmp_path.iterdir()) == []
 
 
 def test_opset_the_exporter_did_not_write_is_an_error(tiny_model, tmp_path, monkeypatch):

@@ -76,6 +76,25 @@ def test_read_image_gray_to_rgb_and_rejects_corrupt(tmp_path):
         io.read_image(tmp_path / "t.png")
 
 
+@pytest.mark.parametrize("magic, maxval, channels", [(b"P5", 4095, 1), (b"P6", 1023, 3), (b"P5", 100, 1),
+                                                      (b"P5", 255, 1), (b"P6", 65535, 3)])
+def test_pgm_and_ppm_are_scaled_by_their_maxval(tmp_path, magic, maxval, channels):
+    """OpenCV returns a PGM/PPM's samples as stored: a 12-bit PGM (maxval 4095) would read almost black."""
+    rng = np.random.default_rng(0)
+    samples = rng.integers(0, maxval + 1, size=(3, 5, channels))
+    samples.flat[:2] = 0, maxval
+    dtype = ">u2" if maxval > 255 else "u1"
+    header = magic + b"\n# a comment\n5 3\n" + str(maxval).encode() + b"\n"
+    (tmp_path / "image.pnm").write_bytes(header + samples.astype(dtype).tobytes())
+    image = io.read_image(tmp_path / "image.pnm")
+    expected = np.rint(samples * 255 / maxval)
+    if maxval == 65535:
+        expected = samples // 257  # as a 16-bit PNG is read
+    assert image.dtype == np.uint8 and image.shape == (3, 5, 3)
+    assert np.array_equal(image, np.broadcast_to(expected, (3, 5, 3)).astype(np.uint8))
+    assert image.flat[0] == 0 and image.max() == 255
+
+
 def test_image_claiming_too_many_pixels_is_unreadable_not_a_crash(tmp_path):
     # OpenCV raises its own cv2.error for a header over its pixel limit, where it returns None for others.
     import struct
@@ -102,6 +121,26 @@ def test_failed_write_keeps_the_old_file_and_leaves_no_temporary(tmp_path):
             raise RuntimeError("interrupted")
     assert np.array_equal(io.read_npy(target), np.ones(3))
     assert [p.name for p in tmp_path.iterdir()] == ["out.npy"]
+
+
+def test_a_write_keeps_the_mode_of_the_file_it_replaces_and_writes_through_a_link(tmp_path):
+    target = tmp_path / "out.npy"
+    io.write_npy(target, np.ones(3))
+    assert target.stat().st_mode & 0o777 == 0o666 & ~io._umask()
+    target.chmod(0o600)
+    link = tmp_path / "link.npy"
+    link.symlink_to(target)
+    io.write_npy(link, np.zeros(3))
+    assert link.is_symlink() and np.array_equal(io.read_npy(target), np.zeros(3))
+    assert target.stat().st_mode & 0o777 == 0o600
+
+
+def test_umask_is_read_without_changing_it():
+    old = os.umask(0o027)
+    try:
+        assert io._umask() == 0o027 and os.umask(0o027) == 0o027
+    finally:
+        os.umask(old)
 
 
 def test_failed_write_removes_the_folders_it_made_and_keeps_the_others(tmp_path):

@@ -140,6 +140,11 @@ def test_failed_save_keeps_the_old_file(tmp_path, monkeypatch):
     assert sorted(os.listdir(tmp_path)) == ["model.ckpt"]
 
 
+class _RunsACommand:
+    def __reduce__(self):  # what unpickling it would run; a safe load runs nothing
+        return os.system, ("exit 0",)
+
+
 def test_unreadable_or_foreign_files_give_clear_errors(tmp_path):
     garbage = tmp_path / "garbage.ckpt"
     garbage.write_bytes(b"not a checkpoint at all")
@@ -151,7 +156,10 @@ def test_unreadable_or_foreign_files_give_clear_errors(tmp_path):
     torch.save(torch.zeros(3), tensor_file)
     with pytest.raises(ValueError, match="holds a Tensor, not a dict"):
         load_checkpoint(tensor_file, ops="reference")
-    with pytest.raises(ValueError, match="expected a dict with a 'model' state dict"):
+    with pytest.raises(ValueError, match="the given dict is not a DCVSMNet checkpoint: expected a state dict, or "
+                                         "a dict with a 'model' or 'state_dict' entry"):
+        load_checkpoint({"epoch": 3}, ops="reference")
+    with pytest.raises(ValueError, match="fits none of the authors' variants"):  # an empty state dict
         load_checkpoint({"state_dict": {}}, ops="reference")
     with pytest.raises(ValueError, match="fits none of the authors' variants.*the closest is"):
         load_checkpoint({"model": {"module.conv.weight": torch.zeros(1)}}, ops="reference")
@@ -169,6 +177,10 @@ def test_unreadable_or_foreign_files_give_clear_errors(tmp_path):
     torch.save({"model": {}, "epoch": np.int64(3)}, unsafe)
     with pytest.raises(ValueError, match=r"Python objects that a safe load .* refuses \(numpy\..*scalar"):
         load_checkpoint(unsafe, ops="reference")
+    runs_code = tmp_path / "runs_code.pt"
+    torch.save({"model": {}, "x": _RunsACommand()}, runs_code)  # torch names os.system's module as blocked
+    with pytest.raises(ValueError, match=r"Python objects that a safe load .* refuses \((posix|nt)\.system\)"):
+        load_checkpoint(runs_code, ops="reference")
     with pytest.raises(ValueError, match="invalid 'config'"):
         load_checkpoint({"format": "dcvsmnet", "version": 1, "config": {"cost_volumes": ["sad"]}, "model": {}},
                         ops="reference")
@@ -252,6 +264,26 @@ def test_only_a_dcvsmnet_is_saved(tmp_path):
         with pytest.raises(ValueError, match=message):
             save_checkpoint(other, path)
     assert path.read_bytes() == before
+
+
+def test_plain_state_dicts_load_as_their_checkpoints_do(authors, tmp_path):
+    """torch.save(model.state_dict()) and {"state_dict": ...} files, in our names or the authors',
+    and a torch.compile'd model's (its "_orig_mod." prefix): what they lack is the variant, which is
+    inferred where the keys tell it and must be named where they do not."""
+    reference = load_checkpoint(authors, ops="reference").state_dict()
+
+    def loads_as_reference(source, **kwargs):
+        loaded = load_checkpoint(source, ops="reference", **kwargs).state_dict()
+        assert loaded.keys() == reference.keys() and all(torch.equal(loaded[k], reference[k]) for k in loaded)
+
+    loads_as_reference(dict(authors["model"]))
+    loads_as_reference({"state_dict": authors["model"], "epoch": 3})
+    ours = {f"_orig_mod.{k}": v for k, v in reference.items()}
+    torch.save(ours, tmp_path / "ours.pt")
+    loads_as_reference(tmp_path / "ours.pt", variant="gwc_and_norm_correlation")
+    with pytest.raises(ValueError, match="cannot tell the variant .*gwc_and_norm_correlation and "
+                                         "gwc_subtract_and_norm_correlation alike; name one"):
+        load_checkpoint(tmp_path / "ours.pt", ops="reference")
 
 
 def test_a_state_dict_of_non_tensors_is_refused():

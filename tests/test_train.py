@@ -49,6 +49,34 @@ def test_a_state_saved_before_a_new_option_resumes_with_its_default(tmp_path):
     assert torch.load(tmp_path / STATE_FILE, weights_only=False)["step"] == 2
 
 
+class _TouchesAFile:
+    """A pickled object whose unpickling creates a file: how a tampered train_state.pt would run code."""
+
+    def __init__(self, path):
+        self.path = path
+
+    def __reduce__(self):
+        return pathlib.Path.touch, (self.path,)
+
+
+def test_resume_runs_no_code_from_the_state_and_reads_states_of_the_older_format(tmp_path):
+    """A run folder may come from someone else: --resume unpickles its state with weights_only, so a state
+    holding code is refused without running it. States that held numpy's RNG state as an array (before
+    it became a list) still resume."""
+    config = dict(max_steps=1, checkpoint_every=1, **TINY)
+    train(TrainConfig("procedural", str(tmp_path), **config))
+    state = torch.load(tmp_path / STATE_FILE, weights_only=True)
+    marker = tmp_path / "code ran"
+    torch.save({**state, "payload": _TouchesAFile(marker)}, tmp_path / STATE_FILE)
+    with pytest.raises(ValueError, match="--resume: cannot read .*train_state.pt"):
+        train(TrainConfig("procedural", str(tmp_path), resume=True, **config))
+    assert not marker.exists()
+    name, keys, *rest = state["rng"]["numpy"]
+    older = {**state, "rng": {**state["rng"], "numpy": (name, np.array(keys, dtype=np.uint32), *rest)}}
+    torch.save(older, tmp_path / STATE_FILE)
+    assert train(TrainConfig("procedural", str(tmp_path), resume=True, **{**config, "max_steps": 2}))["step"] == 2
+
+
 def test_a_new_run_replaces_no_files_and_a_bad_state_is_reported(tmp_path):
     """Without --resume, a folder holding any file a run writes is refused (the files kept); an output
     folder that is a file, and a state file that is not one, fail in one clear line."""

@@ -202,31 +202,49 @@ def save_checkpoint(model: DCVSMNet, path: str | os.PathLike, **extra) -> None:
         torch.save(payload, f)
 
 
+def _name(source) -> str:
+    """How messages name a checkpoint source."""
+    if isinstance(source, dict):
+        return "the given dict"
+    if isinstance(source, (str, os.PathLike)):
+        return repr(os.fspath(source))
+    return repr(getattr(source, "name", f"<{type(source).__name__}>"))
+
+
 def _read(source) -> dict:
     if isinstance(source, dict):
         return source
-    if isinstance(source, (str, os.PathLike)):
-        name = os.fspath(source)
-    elif hasattr(source, "read"):
-        name = getattr(source, "name", f"<{type(source).__name__}>")
-    else:
+    if not isinstance(source, (str, os.PathLike)) and not hasattr(source, "read"):
         raise TypeError(f"a checkpoint is a path, a file object or a loaded dict, got {type(source).__name__}")
+    name = _name(source)
     try:
         data = torch.load(source, map_location="cpu", weights_only=True)
     except FileNotFoundError:
         raise
     except Exception as exc:
         hint = (f"; {STATE_FILE} is a training state, for dcvsm train --resume: load best.pt or final.pt "
-                "from its folder" if os.path.basename(name) == STATE_FILE else "")
-        raise ValueError(f"cannot read checkpoint {name!r}: {_load_error(exc)}{hint}") from exc
+                "from its folder" if os.path.basename(name.strip("'\"")) == STATE_FILE else "")
+        raise ValueError(f"cannot read checkpoint {name}: {_load_error(exc)}{hint}") from exc
     if not isinstance(data, dict):
-        raise ValueError(f"checkpoint {name!r} holds a {type(data).__name__}, not a dict")
+        raise ValueError(f"checkpoint {name} holds a {type(data).__name__}, not a dict")
+    return data
+
+
+def _with_model_entry(data: dict) -> dict:
+    """Plain state dicts in the checkpoint layout, under "model"."""
+    if "model" not in data:
+        if isinstance(data.get("state_dict"), dict):  # another common layout: {"state_dict": ..., "epoch": ...}
+            return {**data, "model": data["state_dict"]}
+        if data and all(isinstance(v, torch.Tensor) for v in data.values()):  # torch.save(model.state_dict())
+            return {"model": data}
     return data
 
 
 def _load_error(exc: Exception) -> str:
     """What a failed torch.load means, in one line (its own message is a page, with advice to load unsafely)."""
-    unsafe = re.findall(r"Unsupported global: GLOBAL (\S+)", str(exc))
+    # "Unsupported global: GLOBAL x.y was not an allowed global" or, for os, subprocess and the like,
+    # "Trying to load unsupported GLOBAL posix.system whose module posix is blocked".
+    unsafe = re.findall(r"unsupported (?:global: )?GLOBAL ([\w.]+)", str(exc), re.IGNORECASE)
     if unsafe:
         return (f"it holds Python objects that a safe load (torch.load(weights_only=True)) refuses "
                 f"({', '.join(unsafe)}); checkpoints are only read that way")
@@ -239,7 +257,8 @@ def load_checkpoint(source, variant: str | DCVSMNetConfig | None = None,
                     ops: str | OpSet = "ext", max_disp: int | None = None) -> DCVSMNet:
     """Build the model a checkpoint holds and load its weights (strictly).
 
-    source: a path, or the already loaded dict. variant: the expected variant (a `VARIANTS` name or
+    source: a path, or the already loaded dict: our checkpoint, the authors', or a plain state dict in
+    either's names (`torch.save(model.state_dict())`, or under a "state_dict" entry). variant: the expected variant (a `VARIANTS` name or
     a config; its cost volumes and coupling are checked, not its max_disp). Our files store theirs, so
     it is optional; the authors' files do not, so without it the variant is inferred from the keys
     where that is unambiguous. max_disp: the disparity range of the network built (default: the one
@@ -247,18 +266,21 @@ def load_checkpoint(source, variant: str | DCVSMNetConfig | None = None,
     convolutions slide along the disparity axis. Floating tensors are cast to float32 (the authors'
     test vectors store float16). Returns the model in eval mode.
     """
-    data = _read(source)
+    data = _with_model_entry(_read(source))
     if not isinstance(data.get("model"), dict):
-        raise ValueError("not a DCVSMNet checkpoint: expected a dict with a 'model' state dict")
+        raise ValueError(f"{_name(source)} is not a DCVSMNet checkpoint: expected a state dict, or a dict with a "
+                         "'model' or 'state_dict' entry holding one")
     odd_keys = [k for k in data["model"] if not isinstance(k, str)]
     if odd_keys:
-        raise ValueError("not a DCVSMNet checkpoint: its 'model' entry has keys that are not parameter names "
-                         f"({', '.join(map(repr, odd_keys[:5]))})")
+        raise ValueError(f"{_name(source)} is not a DCVSMNet checkpoint: its state dict has keys that are not "
+                         f"parameter names ({', '.join(map(repr, odd_keys[:5]))})")
     odd = sorted(k for k, v in data["model"].items() if not isinstance(v, torch.Tensor))
     if odd:
-        raise ValueError("not a DCVSMNet checkpoint: its 'model' entry holds non-tensors "
+        raise ValueError(f"{_name(source)} is not a DCVSMNet checkpoint: its state dict holds non-tensors "
                          f"({_summarize(set(odd), set(data['model']))})")
-    state_dict = {k: v.float() if v.is_floating_point() else v for k, v in data["model"].items()}
+    # torch.compile's wrapper saves its network under _orig_mod (DataParallel's "module." is the authors').
+    state_dict = {k.replace("_orig_mod.", ""): v.float() if v.is_floating_point() else v
+                  for k, v in data["model"].items()}
     not_finite = {k for k, v in state_dict.items() if v.is_floating_point() and not torch.isfinite(v).all()}
     if not_finite:  # its disparities would be NaN everywhere
         raise ValueError(f"checkpoint holds NaN or infinite weights ({_summarize(not_finite, set(state_dict))}): "
@@ -281,7 +303,7 @@ def load_checkpoint(source, variant: str | DCVSMNetConfig | None = None,
         if wanted is None:
             found = authors_variants(state_dict)
             if len(found) > 1:
-                raise ValueError(f"cannot tell the variant of this authors' checkpoint: it fits {' and '.join(found)} "
+                raise ValueError(f"cannot tell the variant of this checkpoint: it fits {' and '.join(found)} "
                                  "alike; name one (variant=..., or dcvsm's --cost-volumes)")
             if not found:
                 closest = min(AUTHORS_PAIRS, key=lambda name: _distance(state_dict, VARIANTS[name]))

@@ -57,8 +57,8 @@ class StereoGeometry:
 
 def disparity_to_depth(disparity, geometry: StereoGeometry):
     """Depth maps of disparity maps (numpy array or tensor of any shape, floating, in pixels): same
-    type, shape and device, float32 (float64 for float64). Where disparity + doffs <= 0 or the
-    disparity is not finite there is no depth: NaN."""
+    type, shape and device, float32 (float64 for float64). Where disparity + doffs <= 0, the
+    disparity is not finite, or the depth overflows the dtype (a disparity near 0) there is no depth: NaN."""
     if not isinstance(geometry, StereoGeometry):
         raise ValueError(f"geometry must be a StereoGeometry, got {type(geometry).__name__}")
     if isinstance(disparity, np.ma.MaskedArray):  # np.where would read the values behind the mask
@@ -67,12 +67,14 @@ def disparity_to_depth(disparity, geometry: StereoGeometry):
         if not np.issubdtype(disparity.dtype, np.floating):
             raise ValueError(f"disparity must be a floating array, got {disparity.dtype}")
         d = disparity.astype(np.float64 if disparity.dtype == np.float64 else np.float32) + geometry.doffs
-        with np.errstate(divide="ignore", invalid="ignore"):
-            return np.where(np.isfinite(d) & (d > 0), geometry.focal * geometry.baseline / d, np.nan).astype(d.dtype)
+        with np.errstate(all="ignore"):
+            depth = (geometry.focal * geometry.baseline / d).astype(d.dtype)
+        return np.where(np.isfinite(d) & np.isfinite(depth) & (d > 0), depth, np.nan).astype(d.dtype)
     if isinstance(disparity, torch.Tensor):
         if not disparity.is_floating_point():
             raise ValueError(f"disparity must be a floating tensor, got {disparity.dtype}")
         d = disparity.to(torch.float64 if disparity.dtype == torch.float64 else torch.float32) + geometry.doffs
         depth = (geometry.focal * geometry.baseline) / d
-        return torch.where(torch.isfinite(d) & (d > 0), depth, torch.full_like(d, float("nan")))
+        ok = torch.isfinite(d) & torch.isfinite(depth) & (d > 0)
+        return torch.where(ok, depth, torch.full_like(d, float("nan")))
     raise ValueError(f"disparity must be a numpy array or a tensor, got {type(disparity).__name__}")

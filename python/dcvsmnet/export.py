@@ -141,9 +141,29 @@ def _check_path(path) -> pathlib.Path:
     path = pathlib.Path(path)
     if path.is_dir():
         raise ValueError(f"path {path} is a directory; name the .onnx file to write")
-    if not path.parent.is_dir():
-        raise ValueError(f"path {path}: the folder {path.parent} does not exist")
+    try:
+        io.check_parent_folders(path)  # missing folders are made when the file is written
+    except NotADirectoryError as error:
+        raise ValueError(str(error)) from None
     return path
+
+
+def check_onnxruntime_loads(model_bytes: bytes, opset: int) -> None:
+    """ValueError when the installed onnxruntime (if any) cannot load the file: onnx knows newer opsets
+    than onnxruntime runs, and a file no runtime here loads was never checked."""
+    try:
+        import onnxruntime
+    except ImportError:
+        return
+    options = onnxruntime.SessionOptions()
+    options.log_severity_level = 3  # errors only: the exception below says what failed
+    try:
+        onnxruntime.InferenceSession(model_bytes, options, providers=["CPUExecutionProvider"])
+    except Exception as error:  # onnxruntime raises its own Fail / InvalidGraph classes
+        detail = str(error).splitlines()[0][:200]
+        hint = "; choose an older opset" if "opset" in str(error).lower() else ""
+        raise ValueError(f"opset {opset}: onnxruntime {onnxruntime.__version__} cannot load the exported file "
+                         f"({detail}){hint}") from None
 
 
 def exportable_copy(model: DCVSMNet) -> DCVSMNet:
@@ -211,6 +231,8 @@ def export_onnx(model: DCVSMNet, path, height: int, width: int, *, batch: int = 
     if written != opset:  # the exporter falls back to its own opset when it cannot convert
         raise ValueError(f"opset {opset}: torch {torch.__version__}'s exporter wrote opset {written} instead")
     onnx.checker.check_model(proto, full_check=True)
+    data = proto.SerializeToString()
+    check_onnxruntime_loads(data, opset)
     with io.atomic_output(path) as f:
-        f.write(proto.SerializeToString())
+        f.write(data)
     return path

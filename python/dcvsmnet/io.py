@@ -15,6 +15,7 @@ import math
 import os
 import pathlib
 import re
+import stat
 import tempfile
 
 import numpy as np
@@ -28,6 +29,8 @@ def atomic_output(path, mode: str = "wb"):
     """Yields a file object on a temporary file beside `path`; renames it onto `path` on success and
     removes it, and the parent folders it made, on failure."""
     path = pathlib.Path(path)
+    if path.is_symlink():  # write the file it points to, as `>` in a shell does, not over the link
+        path = path.resolve()
     if path.is_dir():  # else os.replace fails at the end, naming the temporary file
         raise IsADirectoryError(f"{path}: is a folder, not a file to write")
     check_parent_folders(path)  # else mkdir says "File exists"
@@ -40,7 +43,7 @@ def atomic_output(path, mode: str = "wb"):
         except OSError as error:  # a read-only folder: name the output, not the temporary file
             raise OSError(error.errno, error.strerror, str(path)) from error
         with os.fdopen(fd, mode) as f:
-            os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes 0600; give the file the usual permissions
+            os.chmod(tmp, _new_file_mode(path))  # mkstemp makes 0600
             yield f
             f.flush()
             os.fsync(f.fileno())
@@ -75,7 +78,22 @@ def _cv2():
     return cv2
 
 
+def _new_file_mode(path: pathlib.Path) -> int:
+    """The permissions of the file replacing `path`: those of the file it replaces, else what a new file
+    gets under the process's umask."""
+    with contextlib.suppress(OSError):
+        if path.is_file():
+            return stat.S_IMODE(path.stat().st_mode)
+    return 0o666 & ~_umask()
+
+
 def _umask() -> int:
+    """The umask, read from /proc where Linux gives it: os.umask reads it only by setting it, and a file
+    another thread made in that moment would get mode 0666."""
+    with contextlib.suppress(OSError, ValueError):
+        for line in pathlib.Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("Umask:"):
+                return int(line.split()[1], 8)
     mask = os.umask(0)
     os.umask(mask)
     return mask
@@ -126,9 +144,14 @@ def _decode(path) -> np.ndarray:
 
 
 def read_image(path) -> np.ndarray:
-    """-> uint8 [H, W, 3] RGB. 16-bit images are scaled to 8 bits; an alpha channel is dropped."""
+    """-> uint8 [H, W, 3] RGB. 16-bit images are scaled to 8 bits, and PGM/PPM images by their maxval
+    (a 12-bit PGM has maxval 4095); an alpha channel is dropped."""
     image = _decode(path)
-    if image.dtype == np.uint16:
+    maxval = _netpbm_maxval(path)
+    if maxval is not None and maxval not in (255, 65535):  # OpenCV returns the samples unscaled
+        scaled = np.rint(np.minimum(image, maxval).astype(np.float64) * 255 / maxval)
+        image = scaled.astype(np.uint8)
+    elif image.dtype == np.uint16:
         image = (image // 257).astype(np.uint8)
     if image.dtype != np.uint8:
         raise UnreadableFileError(f"{path}: unsupported image dtype {image.dtype}")
@@ -137,6 +160,19 @@ def read_image(path) -> np.ndarray:
     if image.shape[2] == 4:
         image = image[:, :, :3]
     return np.ascontiguousarray(image[:, :, ::-1])  # OpenCV decodes to BGR
+
+
+_NETPBM_HEADER = re.compile(rb"P[2356](?:\s+|#[^\n]*\n)+(?:\d+(?:\s+|#[^\n]*\n)+){2}(\d+)\s")
+
+
+def _netpbm_maxval(path) -> int | None:
+    """The maxval of a PGM/PPM file (P2, P3, P5, P6), else None. Comments may sit between the fields."""
+    with contextlib.suppress(OSError):
+        with open(path, "rb") as f:
+            match = _NETPBM_HEADER.match(f.read(4096))
+        if match and int(match.group(1)) > 0:
+            return int(match.group(1))
+    return None
 
 
 _PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"

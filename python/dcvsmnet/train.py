@@ -23,6 +23,7 @@ import json
 import math
 import os
 import pathlib
+import pickle
 import random
 import sys
 import time
@@ -513,7 +514,7 @@ class Trainer:
             "step": self.step, "epoch": self.epoch, "position": self.position,
             "best_epe": self.best_epe, "history": self.history, "pending_losses": self.pending_losses,
             "data_files": self.data_files,
-            "rng": {"torch": torch.get_rng_state(), "numpy": np.random.get_state(), "python": random.getstate(),
+            "rng": {"torch": torch.get_rng_state(), "numpy": _numpy_rng_state(), "python": random.getstate(),
                     "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else None},
         }
 
@@ -529,7 +530,7 @@ class Trainer:
                              "to start it again" if (self.output / LOG_FILE).exists() else "")
             raise ValueError(f"--resume: no {STATE_FILE} in {self.output}{stopped_early}")
         try:
-            state = torch.load(path, map_location="cpu", weights_only=False)  # RNG states are not tensors
+            state = _load_state_file(path)
         except Exception as exc:
             raise ValueError(f"--resume: cannot read {path}: {exc}") from exc
         optional = {"data_files"}  # states saved before it was added have none
@@ -557,7 +558,8 @@ class Trainer:
         self.pending_losses = state["pending_losses"]
         rng = state["rng"]
         torch.set_rng_state(rng["torch"])
-        np.random.set_state(rng["numpy"])
+        name, keys, *rest = rng["numpy"]
+        np.random.set_state((name, np.asarray(keys, dtype=np.uint32), *rest))
         random.setstate(rng["python"])
         if rng["cuda"] is not None and torch.cuda.is_available() and len(rng["cuda"]) == torch.cuda.device_count():
             torch.cuda.set_rng_state_all(rng["cuda"])
@@ -684,6 +686,25 @@ class Trainer:
 def _plain(value):
     """Config values as JSON would hold them (tuples and lists alike)."""
     return json.loads(json.dumps(value))
+
+
+def _numpy_rng_state() -> tuple:
+    """numpy's global RNG state with its key array as a list of ints, so that the training state loads
+    with torch.load(weights_only=True): an unpickler that runs no code from a shared run folder."""
+    name, keys, *rest = np.random.get_state()
+    return (name, keys.tolist(), *rest)
+
+
+def _load_state_file(path) -> dict:
+    try:
+        return torch.load(path, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError:
+        # States saved before _numpy_rng_state held numpy's key array itself: allow exactly the numpy
+        # names a plain array needs, and nothing that runs code.
+        multiarray = getattr(np, "_core", None) or np.core  # numpy 2 renamed numpy.core
+        allowed = [np.ndarray, np.dtype, multiarray.multiarray._reconstruct, type(np.dtype(np.uint32))]
+        with torch.serialization.safe_globals(allowed):
+            return torch.load(path, map_location="cpu", weights_only=True)
 
 
 def _replica_difference(model: torch.nn.Module) -> float:
