@@ -5,7 +5,10 @@
 impl: `reference` is `DCVSMNet(ops="reference")`, eager (the authors' network as they run it);
 `fast-fp32` / `fast-bf16` are `optimize_for_inference(model, dtype=...)` with its defaults (CUDA
 graphs, channels-last); `fast-fp32-nchw` keeps NCHW layouts (channels_last=False), for comparison;
-with DCVSM_BENCH_COMPILE=1 also `fast-fp32-compile` / `fast-bf16-compile` (compile=True, CUDA, batch 1).
+with DCVSM_BENCH_COMPILE=1 also `fast-fp32-compile` / `fast-bf16-compile` (compile=True, CUDA, batch 1);
+`fast-fp32-winograd` (CUDA, TF32 off) routes the 3x3 convolutions to dcvsm_ext.conv3x3_winograd
+(DCVSM_CUDA_WINOGRAD=1 while it is built; every other fast case is built with the switch off), and the
+`winograd_convs` column counts them.
 precision: `default` is PyTorch's (cuDNN TF32 on), `tf32-off` turns TF32 off for convolutions and
 matmuls, on both paths. CUDA: batch 1 at both precisions, batch 4 (throughput) at the default one;
 CPU: batch 1, 3 rounds (the reference takes seconds a call).
@@ -43,7 +46,9 @@ WARMUP = {"cpu": 1, "cuda": 3}
 FAST = {"fast-fp32": dict(dtype=torch.float32), "fast-bf16": dict(dtype=torch.bfloat16),
         "fast-fp32-nchw": dict(dtype=torch.float32, channels_last=False),
         "fast-fp32-compile": dict(dtype=torch.float32, compile=True),
-        "fast-bf16-compile": dict(dtype=torch.bfloat16, compile=True)}
+        "fast-bf16-compile": dict(dtype=torch.bfloat16, compile=True),
+        "fast-fp32-winograd": dict(dtype=torch.float32)}
+WINOGRAD = {"fast-fp32-winograd"}  # built with DCVSM_CUDA_WINOGRAD=1, the others with it off, whatever the shell says
 COMPILE = os.environ.get("DCVSM_BENCH_COMPILE") == "1"  # opt-in: compiling takes a minute or more a case
 
 
@@ -54,7 +59,8 @@ def _cases():
             yield from (("cpu", "default", 1, impl) for impl in ("reference", "fast-fp32") + bf16)
         else:
             yield from (("cuda", "default", 1, impl) for impl in ("reference", "fast-fp32", "fast-bf16"))
-            yield from (("cuda", "tf32-off", 1, impl) for impl in ("reference", "fast-fp32", "fast-fp32-nchw"))
+            yield from (("cuda", "tf32-off", 1, impl)
+                        for impl in ("reference", "fast-fp32", "fast-fp32-nchw", "fast-fp32-winograd"))
             yield from (("cuda", "default", 4, impl) for impl in ("reference", "fast-fp32", "fast-bf16"))
             if COMPILE:
                 yield from (("cuda", "default", 1, impl) for impl in ("fast-fp32-compile", "fast-bf16-compile"))
@@ -139,8 +145,18 @@ def test_fast_eval_384x1248(benchmark, device, precision_name, batch, impl):
         if impl == "reference":
             model = _reference(device)
         else:  # the graph of this shape is captured here, before the timer starts
-            model = optimize_for_inference(_reference(device), height=HEIGHT, width=WIDTH, batch_size=batch,
-                                           **FAST[impl])
+            switch = os.environ.get("DCVSM_CUDA_WINOGRAD")
+            os.environ["DCVSM_CUDA_WINOGRAD"] = "1" if impl in WINOGRAD else "0"
+            try:
+                model = optimize_for_inference(_reference(device), height=HEIGHT, width=WIDTH, batch_size=batch,
+                                               **FAST[impl])
+            finally:
+                if switch is None:
+                    del os.environ["DCVSM_CUDA_WINOGRAD"]
+                else:
+                    os.environ["DCVSM_CUDA_WINOGRAD"] = switch
+            benchmark.extra_info["winograd_convs"] = sum(bool(getattr(m, "winograd", False))
+                                                         for m in model.net.modules())
 
         def forward():
             with torch.inference_mode():
@@ -163,9 +179,13 @@ def test_fast_eval_384x1248(benchmark, device, precision_name, batch, impl):
             return
         info = _compare(model, out, device, batch, precision_name)
     benchmark.extra_info.update(info)
-    if impl.startswith("fast-fp32") and (device == "cpu" or precision_name == "tf32-off"):
+    if impl in WINOGRAD:  # not yet run on a card: its figures are recorded, not held to a bound
+        pass
+    elif impl.startswith("fast-fp32") and (device == "cpu" or precision_name == "tf32-off"):
         assert info["max_abs_diff_same_choice"] <= 1e-3, info
         assert info["flipped"] < 0.01, info
+    elif impl.startswith("fast-fp32"):  # TF32 on both: measured on an H100, 0.0025 px and 0.9 % flipped
+        assert info["max_abs_diff_same_choice"] < 0.05 and info["flipped"] < 0.03, info
     elif impl.startswith("fast-bf16"):  # measured on the CPU: p99 0.11 px, 6.6% flipped
         assert info["p99_abs_diff_same_choice"] < 1 and info["flipped"] < 0.25, info
     if device == "cuda":
@@ -182,7 +202,7 @@ def report(path) -> str:
     reference = {b["group"]: b["stats"]["median"] for b in benches if b["params"]["impl"] == "reference"}
     cards = sorted({b["extra_info"].get("card", "CPU") for b in benches})
     columns = ("pairs_per_s", "peak_mib", "max_abs_diff", "frac_within_1e_3", "flipped",
-               "max_abs_diff_same_choice", "cuda_graph")
+               "max_abs_diff_same_choice", "cuda_graph", "winograd_convs")
     lines = [f"card: {', '.join(cards)}", "",
              "| group | impl | median (ms) | vs reference | " + " | ".join(columns) + " |",
              "|---|---|---:|---:|" + "---:|" * len(columns)]

@@ -1,7 +1,7 @@
 """Each op at the KITTI working size (B=1, 384x1248 input: 96x312 features, 48 disparities), forward
 and forward+backward, three implementations side by side in one run: the reference loop
 (`dcvsm_ext.reference`, the authors' formulation), the best pure-PyTorch formulation we could write
-(`torch_formulations.py`) and the fused op (`dcvsm_ext`). Each result is checked after timing.
+(`torch_formulations.py`) and the fused op (`dcvsm_ext`). Each result, and each gradient, is checked after timing against the float64 reference.
 
     pytest benchmarks/bench_ops.py --benchmark-json=ops.json && python benchmarks/speedup_table.py ops.json
 """
@@ -30,10 +30,18 @@ def expected(op, device):
     return getattr(dcvsm_ext.reference, op)(*[a.double() if torch.is_tensor(a) else a for a in args]).float()
 
 
-def check(out, op, device):
-    want = expected(op, device)
+@functools.cache
+def expected_grads(op, device):
+    """The float64 reference's gradients for a grad_output of ones."""
+    args, differentiable = inputs(op, device)
+    args = [a.double().requires_grad_(i in differentiable) if torch.is_tensor(a) else a for i, a in enumerate(args)]
+    out = getattr(dcvsm_ext.reference, op)(*args)
+    return [g.float() for g in torch.autograd.grad(out, [args[i] for i in differentiable], torch.ones_like(out))]
+
+
+def check(out, want, what):
     error = (out.detach() - want).abs().max().item()
-    assert error <= 1e-4 * max(1.0, want.abs().max().item()), f"{op}: max error {error}"
+    assert error <= 1e-4 * max(1.0, want.abs().max().item()), f"{what}: max error {error}"
 
 
 @pytest.mark.parametrize("impl", list(IMPLS))
@@ -45,7 +53,7 @@ def test_forward(benchmark, rounds, op, device, impl):
     fn = getattr(IMPLS[impl], op)
     with torch.no_grad():
         out = benchmark.pedantic(synchronized(lambda: fn(*args), device), rounds=rounds, warmup_rounds=1)
-    check(out, op, device)
+    check(out, expected(op, device), op)
 
 
 @pytest.mark.parametrize("impl", list(IMPLS))
@@ -64,8 +72,9 @@ def test_forward_backward(benchmark, rounds, op, device, impl):
         return out, grads
 
     out, grads = benchmark.pedantic(synchronized(step, device), rounds=rounds, warmup_rounds=1)
-    check(out, op, device)
-    assert all(torch.isfinite(g).all() for g in grads)
+    check(out, expected(op, device), op)
+    for i, grad, want in zip(differentiable, grads, expected_grads(op, device)):
+        check(grad, want, f"{op} gradient of argument {i}")
 
 
 @pytest.mark.parametrize("memory", ["fresh", "touched"])

@@ -32,3 +32,10 @@ def synchronized(fn, device):
 def rounds(request):
     """Few rounds on the CPU, where the reference takes up to seconds per call; many on the GPU."""
     return 5 if request.node.callspec.params.get("device", "cpu") == "cpu" else 50
+
+
+@pytest.fixture(autouse=True)
+def _name_the_card(request):
+    """Every benchmark on a CUDA device records the card's name in extra_info (a GPU figure names its card)."""
+    if "benchmark" in request.fixturenames and "cuda" in request.node.name and torch.cuda.is_available():
+        request.getfixturevalue("benchmark").extra_info["card"] = torch.cuda.get_device_name()

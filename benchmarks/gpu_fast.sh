@@ -24,18 +24,20 @@ PY=${PYTHON:-python3}
 R=$OUT/fast
 mkdir -p "$R"
 # DCVSM_CUDA_WINOGRAD=1: the fast float32 path runs its 3x3 convolutions by Winograd while TF32 is off
-# (dcvsmnet.fast._cuda_winograd_enabled), so that this script measures it.
+# (dcvsmnet.fast._cuda_winograd_enabled), so that the profile and the ablation measure it;
+# benchmarks/bench_fast.py sets the switch per case (fast-fp32 without it, fast-fp32-winograd with it).
 export PYTHONUNBUFFERED=1 MAX_JOBS=${MAX_JOBS:-$(nproc)} DCVSM_CUDA=1 DCVSM_CUDA_WINOGRAD=${DCVSM_CUDA_WINOGRAD:-1}
 export PYTHONPATH=$PWD:$PWD/python${PYTHONPATH:+:$PYTHONPATH}
 status=0
 
 { date -u; nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader
   "$PY" -c "import torch; print('torch', torch.__version__, 'cuda', torch.version.cuda)"; } | tee "$R/env.txt"
-if ! "$PY" -c "import dcvsm_ext, sys; sys.exit(0 if dcvsm_ext.has_cuda() else 1)" 2>/dev/null; then
-  SECONDS=0
-  timeout -k 10 300 "$PY" setup.py build_ext --inplace >"$R/build.log" 2>&1 || { tail -30 "$R/build.log"; exit 1; }
-  echo "built in ${SECONDS}s"
-fi
+# Always: a warm machine keeps its (ignored) build between calls, and ninja recompiles only the csrc/
+# files changed since, so that a kernel edit is never timed by the previous build.
+SECONDS=0
+timeout -k 10 300 "$PY" setup.py build_ext --inplace >"$R/build.log" 2>&1 || { tail -30 "$R/build.log"; exit 1; }
+"$PY" -c "import dcvsm_ext, sys; sys.exit(0 if dcvsm_ext.has_cuda() else 1)" || { echo "built without CUDA"; exit 1; }
+echo "built in ${SECONDS}s"
 
 stage() {  # stage NAME SECONDS COMMAND...: runs it with a time limit, its output in $R/NAME.log
   local name=$1 limit=$2 left=$(( LIMIT - ($(date +%s) - START) )); shift 2

@@ -40,11 +40,11 @@ export PYTHONPATH=$PWD:$PWD/python${PYTHONPATH:+:$PYTHONPATH}
 nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader | tee "$OUT/env.txt"
 "$PY" -c "import torch; print('torch', torch.__version__, 'cuda', torch.version.cuda)" | tee -a "$OUT/env.txt"
 
-if ! "$PY" -c "import dcvsm_ext, sys; sys.exit(0 if dcvsm_ext.has_cuda() else 1)" 2>/dev/null; then
-  SECONDS=0
-  timeout -k 10 300 "$PY" setup.py build_ext --inplace >"$OUT/build.log" 2>&1 || { tail -30 "$OUT/build.log"; exit 1; }
-  echo "built in ${SECONDS}s"
-fi
+# Always (incremental on a warm machine, which keeps its build): never train on a stale build.
+SECONDS=0
+timeout -k 10 300 "$PY" setup.py build_ext --inplace >"$OUT/build.log" 2>&1 || { tail -30 "$OUT/build.log"; exit 1; }
+"$PY" -c "import dcvsm_ext, sys; sys.exit(0 if dcvsm_ext.has_cuda() else 1)" || { echo "built without CUDA"; exit 1; }
+echo "built in ${SECONDS}s"
 
 if [ -z "${RESUME:-}" ] && [ -n "${ARGS:-}" ]; then
   echo "$ARGS" >"$RUN/args.txt"
@@ -95,8 +95,10 @@ EOF
   [ -n "${LR:-}" ] && echo "--lr $LR" >>"$RUN/args.txt"  # e.g. a lower start when continuing from INIT
   cp "$RUN/args.txt" "$OUT/args.txt"
 elif [ ! -f "$RUN/train_state.pt" ]; then
-  cat transfer/state.part-* >"$RUN/train_state.pt" && tar -xzf transfer/run.tar.gz -C "$RUN" ./args.txt ./log.jsonl \
-    || { echo "no run to resume"; exit 1; }
+  # Into a temporary file, renamed only once whole: a failed restore leaves no state for a retry to trust.
+  compgen -G "transfer/state.part-*" >/dev/null && cat transfer/state.part-* >"$RUN/train_state.pt.tmp" \
+    && tar -xzf transfer/run.tar.gz -C "$RUN" ./args.txt ./log.jsonl && mv "$RUN/train_state.pt.tmp" "$RUN/train_state.pt" \
+    || { rm -f "$RUN/train_state.pt.tmp"; echo "no run to resume"; exit 1; }
 fi
 cat "$RUN/args.txt"
 
@@ -110,7 +112,8 @@ timeout -k 10 $(( LEFT > 120 ? LEFT - 20 : 100 )) "$PY" -m dcvsmnet train --data
   --batch-size 8 --crop 256x512 --val-size 48 --val-crop 384x768 --val-every 2 \
   --checkpoint-every 300 --log-every 50 --max-minutes "$TRAIN_MINUTES" --device cuda \
   $(cat "$RUN/args.txt") ${RESUME:+--resume} ${INIT:+--init "$INIT"} 2>"$RUN/train.err" | tee "$RUN/train.out"
-echo "trained for ${SECONDS}s (exit ${PIPESTATUS[0]})"
+TRAIN_STATUS=${PIPESTATUS[0]}
+echo "trained for ${SECONDS}s (exit $TRAIN_STATUS)"
 tail -5 "$RUN/train.err"
 
 "$PY" - "$RUN" "$OUT" <<'EOF'
@@ -126,3 +129,4 @@ tar -czf "$OUT/run.tar.gz" -C "$RUN" --exclude '*.pt' .
 rm -f "$OUT"/*.json "$OUT"/*.log "$OUT"/env.txt "$OUT"/args.txt
 [ -f "$RUN/train_state.pt" ] && split -b 15m "$RUN/train_state.pt" "$OUT/state.part-"
 grep -E '"val_epe"' "$RUN/log.jsonl" | tail -4
+exit "$TRAIN_STATUS"  # the trainer's: 0 when it stopped at its time limit or its last step

@@ -13,7 +13,7 @@ from collections import defaultdict
 
 
 def table(paths):
-    groups, came_from = defaultdict(dict), {}
+    groups, came_from, cards, single = defaultdict(dict), {}, set(), []
     machine = None
     for path in paths:
         with open(path) as f:
@@ -24,11 +24,17 @@ def table(paths):
             if came_from.setdefault(group, path) != path:  # a speedup compares timings of one run
                 raise SystemExit(f"group {group} is in both {came_from[group]} and {path}: give files of "
                                  "different groups (each measured in one run)")
+            if "card" in bench.get("extra_info", {}):
+                cards.add(bench["extra_info"]["card"])
+            if "impl" not in bench["params"]:  # a measurement of its own (bench_ops' first touch), no speedup
+                single.append(f"- {bench['name']}: median {bench['stats']['median'] * 1e3:.2f} ms")
+                continue
             groups[group][bench["params"]["impl"]] = bench["stats"]["median"]
     impls = [i for i in ("reference", "torch", "ext") if any(i in g for g in groups.values())]
     impls += sorted({i for g in groups.values() for i in g} - set(impls))
     lines = [f"machine: {machine.get('cpu', {}).get('brand_raw', platform.processor())}, "
-             f"{machine.get('cpu', {}).get('count', '?')} cores, python {machine.get('python_version', '?')}", "",
+             f"{machine.get('cpu', {}).get('count', '?')} cores, python {machine.get('python_version', '?')}"
+             + (f"; card: {', '.join(sorted(cards))}" if cards else ""), "",
              "| group | " + " | ".join(f"{i} median (ms)" for i in impls) + " | "
              + " | ".join(f"{i} speedup" for i in impls if i != "reference") + " |",
              "|" + "---|" * (1 + 2 * len(impls) - 1)]
@@ -38,7 +44,7 @@ def table(paths):
         medians = [f"{g[i] * 1e3:.2f}" if i in g else "" for i in impls]
         speedups = [f"{ref / g[i]:.1f}x" if ref and i in g else "" for i in impls if i != "reference"]
         lines.append(f"| {name} | " + " | ".join(medians) + " | " + " | ".join(speedups) + " |")
-    return "\n".join(lines)
+    return "\n".join(lines + ([""] + single if single else []))
 
 
 if __name__ == "__main__":

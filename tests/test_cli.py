@@ -206,6 +206,8 @@ def user_errors(tmp_path):
         (["infer", str(good), str(right), "-o", out, "--checkpoint", str(tmp_path / "broken.ckpt"),
           "--cost-volumes", "gwc,concat"], "missing"),
         (["infer", str(good), str(right), "-o", out, "--half"] + FAST, "--half needs --device cuda"),
+        (["infer", str(good), str(right), "-o", out, "--fast", "--bf16", "--half", "--device", "cuda"] + FAST,
+         "--bf16 and --half name two precisions: give one"),
         # outputs that could only fail after the work: refused first
         (["infer", str(good), str(right), "-o", str(good / "x.pfm")] + FAST, "left.png is a file, not a folder"),
         (["demo", "-o", str(tmp_path)], "dcvsm_demo.png is a folder"),

@@ -588,15 +588,33 @@ def test_cuda_low_precision_and_predict(device, dtype):
     assert error.median() < 1.5 and error.quantile(0.9) < 5, (error.median(), error.quantile(0.9))
     image = torch.rand(3, 50, 100, device=device)
     assert dcvsmnet.predict(fast, image, image).shape == (50, 100)
+    # predict hands over images in the weights' dtype, float32 came first: one graph serves both
+    assert fast.graph_shapes == [(1, 3, 64, 128)]
 
 
-@pytest.mark.parametrize("device", CUDA)
-def test_cuda_compile_matches_the_eager_fast_path(device, no_tf32):
+def test_inputs_that_require_grad_and_moves_that_move_nothing():
+    """The output has no gradient, so images that require grad are refused (not silently cut off);
+    a .to() that leaves the weights where they are keeps the captured graphs (a stand-in entry here)."""
+    fast = optimize_for_inference(_model(seed=3, max_disp=32))
+    left, right = _images(1, 32, 64, seed=4)
+    with pytest.raises(ValueError, match="runs without autograd .*differentiate the original DCVSMNet"):
+        fast(left.requires_grad_(True), right)
+    with torch.no_grad():
+        assert fast(left, right).shape == (1, 32, 64)
+    fast._graphs[("stand-in",)] = None
+    fast.to("cpu").float()
+    assert ("stand-in",) in fast._graphs
+    fast.double()
+    assert fast._graphs == {}
+
+
+@pytest.mark.parametrize("device", devices())
+def test_compile_matches_the_eager_fast_path(device, no_tf32):
     """compile=True (opt-in; inductor fuses the bias adds, activations and residual sums), inside
-    the CUDA graph. On the CPU it works too but compiles for ~30 s, so it is tested here only; it
-    comes last, as the slowest."""
+    the CUDA graph on a GPU. The default variant: its norm-correlation stem (one input channel) once
+    failed inductor's stride check on the CPU. It comes last, as the slowest (about 20 s on the CPU)."""
     model = _model(seed=26, max_disp=32, device=device)
     left, right = (t.to(device) for t in _images(1, 32, 64, seed=27))
     fast = optimize_for_inference(model, compile=True)
     torch.testing.assert_close(fast(left, right), optimize_for_inference(model)(left, right), rtol=0, atol=1e-4)
-    assert fast.graph_shapes == [(1, 3, 32, 64)]
+    assert fast.graph_shapes == ([(1, 3, 32, 64)] if device == "cuda" else [])

@@ -61,6 +61,8 @@ def fast_dtype(args) -> torch.dtype | None:
         if getattr(args, "bf16", False):
             raise UsageError("--bf16 needs --fast")
         return None
+    if args.bf16 and getattr(args, "half", False):
+        raise UsageError("--bf16 and --half name two precisions: give one")
     if args.bf16:
         from .fast import no_bfloat16_reason
 

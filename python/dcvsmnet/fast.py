@@ -239,7 +239,11 @@ class _OneDNNConvAct(nn.Module):
 
     def forward(self, x: torch.Tensor, residual: torch.Tensor | None = None) -> torch.Tensor:
         c = self.conv
-        if x.device.type != "cpu" or c.weight.dtype not in (torch.float32, torch.bfloat16):
+        # Under torch.compile, not for one input channel (the norm-correlation stem, cost_agg): there
+        # oneDNN returns a contiguous output where its registration promises channels-last, and
+        # inductor's stride check fails.
+        one_channel_compiled = c.in_channels == 1 and torch.compiler.is_compiling()
+        if x.device.type != "cpu" or c.weight.dtype not in (torch.float32, torch.bfloat16) or one_channel_compiled:
             y = c(x) if residual is None else c(x) + residual
             return y if self.act is None else self.act(y)
         # The op is not on autocast's lists: inputs take the weights' dtype here, as autocast would.
@@ -490,6 +494,9 @@ class _Graph:
     def __init__(self, fn, left: torch.Tensor, right: torch.Tensor) -> None:
         self.device = left.device
         self.lock = threading.Lock()  # one replay at a time: the buffers are shared by every caller
+        # The lock orders the calls on the CPU; this event orders them on the GPU, where a caller on
+        # another stream would otherwise overwrite the inputs while an earlier replay still reads them.
+        self.done = torch.cuda.Event()
         with torch.cuda.device(self.device):
             self.left, self.right = left.clone(), right.clone()
             stream = torch.cuda.Stream()
@@ -505,10 +512,14 @@ class _Graph:
 
     def __call__(self, left: torch.Tensor, right: torch.Tensor) -> torch.Tensor:
         with self.lock, torch.cuda.device(self.device):
+            stream = torch.cuda.current_stream()
+            stream.wait_event(self.done)  # the previous call's copy-out (no wait before the first record)
             self.left.copy_(left)
             self.right.copy_(right)
             self.graph.replay()
-            return self.out.clone()
+            out = self.out.clone()
+            self.done.record(stream)
+            return out
 
 
 _graphs_lock = threading.Lock()  # module-level, not an attribute: a FastDCVSMNet pickles (torch.save)
@@ -523,8 +534,11 @@ class FastDCVSMNet(nn.Module):
     `dcvsmnet.predict` and `dcvsmnet.evaluate` work with it. Attributes: `net` (the transformed
     DCVSMNet), `config` (its variant), `dtype` (the convolutions' precision), `cuda_graphs` (may be
     switched off and on), `max_graphs`. It stays in eval mode (`.train()` warns), saves with
-    `torch.save` and copies with `copy.deepcopy` (graphs are captured again), and may be called from
-    several threads (one replay of a captured graph at a time).
+    `torch.save` (a pickled module: read it back with `torch.load(path, weights_only=False)`, from a
+    source you trust; or save the original DCVSMNet's checkpoint and optimise it again) and copies with
+    `copy.deepcopy` (graphs are captured again), and may be called from several threads and streams
+    (one replay of a captured graph at a time). Its output carries no gradient: images that require
+    grad are refused while autograd is on.
     """
 
     def __init__(self, net: DCVSMNet, dtype: torch.dtype, *, cuda_graphs: bool, channels_last: bool,
@@ -564,8 +578,14 @@ class FastDCVSMNet(nn.Module):
         return super().train(False)
 
     def _apply(self, fn, *args, **kwargs):
-        self._graphs.clear()  # .to() / .cuda() move the weights the graphs read
-        return super()._apply(fn, *args, **kwargs)
+        def where() -> list:
+            return [(t.data_ptr(), t.dtype, t.device) for t in (*self.net.parameters(), *self.net.buffers())]
+
+        before = where()
+        result = super()._apply(fn, *args, **kwargs)
+        if where() != before:  # .to() / .cuda() moved the weights the graphs read; a no-op .to() keeps them
+            self._graphs.clear()
+        return result
 
     @property
     def config(self):
@@ -579,14 +599,18 @@ class FastDCVSMNet(nn.Module):
 
     def forward(self, left: torch.Tensor, right: torch.Tensor) -> torch.Tensor:
         _check_images(left, right)  # shapes, floating, one dtype and device
-        device = next(self.net.parameters()).device
-        if left.device != device:
-            raise ValueError(f"the images must be on the model's device {device}, got {left.device}")
+        weight = next(self.net.parameters())
+        if left.device != weight.device:
+            raise ValueError(f"the images must be on the model's device {weight.device}, got {left.device}")
+        if torch.is_grad_enabled() and (left.requires_grad or right.requires_grad):
+            raise ValueError("a FastDCVSMNet runs without autograd (its output has no gradient): pass images "
+                             "that do not require grad, or differentiate the original DCVSMNet")
+        left, right = left.to(weight.dtype), right.to(weight.dtype)  # as _run would: one graph per shape
         with torch.inference_mode():
             graph = self._graph(left, right)
             out = self._run(left, right) if graph is None else graph(left, right)
         # Outside inference mode a copy is an ordinary tensor, as DCVSMNet's output: the caller may
-        # change it in place or use it in a graph autograd records (one small [B, H, W] copy).
+        # change it in place or use it as a constant in a graph autograd records (one small [B, H, W] copy).
         return out if torch.is_inference_mode_enabled() else out.clone()
 
     def _graph(self, left: torch.Tensor, right: torch.Tensor) -> _Graph | None:
