@@ -6,8 +6,16 @@
 #   OUT=/tmp/gpu_out benchmarks/gpu.sh      (needs a CUDA torch, nvcc and a GPU; builds in place)
 #
 # Files in $OUT: env.txt, build.log, tests.log, gpu_report.md, gpu_report.json, bench_ops.log,
-# bench_ops_cuda.json, bench_ops_cuda.md. Each stage has a time limit so that a hang still leaves the others' results.
+# bench_ops_cuda.json, bench_ops_cuda.md. Each stage has a time limit, cut to what is left of LIMIT
+# (default 560 s from the start, inside the device's 600 s per call), so that a hang still leaves the
+# others' results.
 set -uo pipefail
+START=$(date +%s)
+LIMIT=${LIMIT:-560}
+within() {  # within SECONDS: SECONDS, or what is left of LIMIT if less (at least 1)
+  local left=$(( LIMIT - ($(date +%s) - START) ))
+  (( left < $1 )) && echo $(( left > 1 ? left : 1 )) || echo "$1"
+}
 cd "$(dirname "$0")/.."
 OUT=${OUT:-$PWD/gpu_out}
 PY=${PYTHON:-python3}
@@ -25,7 +33,7 @@ status=0
 
 echo "== build"
 SECONDS=0
-if ! timeout 300 "$PY" setup.py build_ext --inplace >"$OUT/build.log" 2>&1; then
+if ! timeout -k 5 "$(within 300)" "$PY" setup.py build_ext --inplace >"$OUT/build.log" 2>&1; then
   tail -40 "$OUT/build.log"
   echo "build failed"
   exit 1
@@ -36,16 +44,16 @@ echo "built in ${SECONDS}s"
 
 echo "== CUDA tests"
 SECONDS=0
-timeout 240 "$PY" -m pytest -q -m cuda -p no:cacheprovider -n 4 --timeout 180 -rf \
+timeout -k 5 "$(within 240)" "$PY" -m pytest -q -m cuda -p no:cacheprovider -n 4 --timeout 180 -rf \
   tests/test_ops.py tests/test_ops_cuda.py >"$OUT/tests.log" 2>&1 || status=1
 tail -25 "$OUT/tests.log"
 echo "tests in ${SECONDS}s"
 
 echo "== benchmarks"
 SECONDS=0
-timeout 200 "$PY" benchmarks/gpu_report.py --out "$OUT" >"$OUT/gpu_report.log" 2>&1 || { status=1; tail -30 "$OUT/gpu_report.log"; }
+timeout -k 5 "$(within 200)" "$PY" benchmarks/gpu_report.py --out "$OUT" >"$OUT/gpu_report.log" 2>&1 || { status=1; tail -30 "$OUT/gpu_report.log"; }
 rm -f "$OUT/gpu_report.log"
-timeout 120 "$PY" -m pytest -q -p no:cacheprovider benchmarks/bench_ops.py -k cuda \
+timeout -k 5 "$(within 120)" "$PY" -m pytest -q -p no:cacheprovider benchmarks/bench_ops.py -k cuda \
   --benchmark-json="$OUT/bench_ops_cuda.json" >"$OUT/bench_ops.log" 2>&1 || status=1
 tail -3 "$OUT/bench_ops.log"
 [ -f "$OUT/bench_ops_cuda.json" ] && "$PY" benchmarks/speedup_table.py "$OUT/bench_ops_cuda.json" >"$OUT/bench_ops_cuda.md"

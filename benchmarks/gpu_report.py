@@ -34,7 +34,7 @@ import dcvsm_ext  # noqa: E402
 import torch_formulations  # noqa: E402
 from dcvsm_ext.testing import KITTI_SHAPES, OPS, make_inputs  # noqa: E402
 
-MAX_SETS = 16
+MAX_SETS = 64  # enough that even norm_correlation's 2.9 MB inputs fill twice an H200's 63 MB L2
 TARGET_SECONDS = 0.3  # per measurement
 
 
