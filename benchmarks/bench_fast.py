@@ -37,7 +37,7 @@ import torch.nn.functional as F
 import dcvsm_ext
 from conftest import devices, synchronized
 from dcvsmnet import DCVSMNet
-from dcvsmnet.fast import bfloat16_supported, optimize_for_inference
+from dcvsmnet.fast import _WinogradConvAct, bfloat16_supported, optimize_for_inference
 from latency_vs_resolution import precision  # beside this file
 
 HEIGHT, WIDTH = 384, 1248
@@ -155,8 +155,8 @@ def test_fast_eval_384x1248(benchmark, device, precision_name, batch, impl):
                     del os.environ["DCVSM_CUDA_WINOGRAD"]
                 else:
                     os.environ["DCVSM_CUDA_WINOGRAD"] = switch
-            benchmark.extra_info["winograd_convs"] = sum(bool(getattr(m, "winograd", False))
-                                                         for m in model.net.modules())
+            benchmark.extra_info["winograd_convs"] = sum(  # CUDA: _ConvEpilogue.winograd; CPU: _WinogradConvAct
+                isinstance(m, _WinogradConvAct) or bool(getattr(m, "winograd", False)) for m in model.net.modules())
 
         def forward():
             with torch.inference_mode():

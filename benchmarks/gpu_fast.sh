@@ -3,7 +3,7 @@
 #
 #   OUT=/tmp/gpu_out [PAIR=motorcycle.npz] [TESTS="tests/test_fast.py ..."] bash benchmarks/gpu_fast.sh
 #
-# Builds the extension in place if it has no CUDA kernels yet, then, in this order (the first stages
+# Builds the extension in place (incrementally on a warm machine), then, in this order (the first stages
 # matter most when time runs short): the CUDA tests of the fast path's files (TESTS); the same-size 3x3
 # convolutions by Winograd against cuDNN with TF32 off (benchmarks/bench_conv3x3.py);
 # benchmarks/bench_fast.py on cuda (reference vs fast float32 / bfloat16 at 384x1248: batch 1 at default

@@ -9,8 +9,9 @@
 #   ARGS="--epoch-size 320" ...                                          (a first call with its choices given:
 #                                                                      no benchmarks, more time to train)
 #
-# The first call builds the extension, times a training step with a new procedural batch each step
-# (fp32 and bf16, default and channels-last layouts, benchmarks/bench_train.py) and the generator
+# Every call builds the extension (incrementally on a warm machine); the first one times a training
+# step with a new procedural batch each step (fp32 and bf16, default and channels-last layouts,
+# benchmarks/bench_train.py) and the generator
 # (benchmarks/bench_procedural.py), picks the precision and layout with the most steps per second
 # (channels-last if it is 5 % faster, bf16 if it is 1.25x faster; with COMPILE_BENCH=1 --compile too, if
 # a call of MINUTES then trains 5 % more steps, its compilation counted) and sizes the paper's 60-epoch
@@ -129,4 +130,6 @@ tar -czf "$OUT/run.tar.gz" -C "$RUN" --exclude '*.pt' .
 rm -f "$OUT"/*.json "$OUT"/*.log "$OUT"/env.txt "$OUT"/args.txt
 [ -f "$RUN/train_state.pt" ] && split -b 15m "$RUN/train_state.pt" "$OUT/state.part-"
 grep -E '"val_epe"' "$RUN/log.jsonl" | tail -4
-exit "$TRAIN_STATUS"  # the trainer's: 0 when it stopped at its time limit or its last step
+# The trainer's status (0 when it stopped at its time limit or its last step), but not timeout's 124 or
+# 137, which the device tool would read as the call itself running out of time.
+case $TRAIN_STATUS in 124|137) echo "the trainer was killed by timeout"; exit 3 ;; *) exit "$TRAIN_STATUS" ;; esac

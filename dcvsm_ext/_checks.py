@@ -107,11 +107,12 @@ def check_slope(negative_slope, dtype: torch.dtype) -> None:
     if negative_slope is not None:
         if isinstance(negative_slope, bool) or not isinstance(negative_slope, numbers.Real):
             raise TypeError(f"negative_slope must be a float or None, got {type(negative_slope).__name__}")
-        if not negative_slope >= 0:  # the backward reads the sign of the input from the output
+        slope = float(negative_slope)  # a numpy float32 compared with float64's limits would overflow
+        if not slope >= 0:  # the backward reads the sign of the input from the output
             raise ValueError(f"negative_slope must be >= 0, got {negative_slope}")
         arithmetic = torch.promote_types(dtype, torch.float32)
         info = torch.finfo(arithmetic)
-        if negative_slope != 0 and not info.tiny <= negative_slope <= info.max:
+        if slope != 0 and not info.tiny <= slope <= info.max:
             raise ValueError(f"negative_slope {negative_slope} is outside {str(arithmetic).removeprefix('torch.')}'s "
                              "normal range (0 means ReLU)")
 

@@ -150,7 +150,7 @@ def conv_epilogue(x: torch.Tensor, bias: torch.Tensor, residual: torch.Tensor | 
         out = out + residual
     if negative_slope is None:
         return out
-    return F.relu(out) if negative_slope == 0 else F.leaky_relu(out, negative_slope)
+    return F.relu(out) if negative_slope == 0 else F.leaky_relu(out, float(negative_slope))  # as the fused op
 
 
 def conv3x3_winograd(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor, residual: torch.Tensor | None = None,

@@ -592,6 +592,25 @@ def test_cuda_low_precision_and_predict(device, dtype):
     assert fast.graph_shapes == [(1, 3, 64, 128)]
 
 
+@pytest.mark.parametrize("device", CUDA)
+def test_cuda_graph_replays_on_two_streams_in_turn(device):
+    """Calls on two streams, alternating, without waiting in between: each replay must wait for the
+    previous one's copy-out (an event), else it overwrites the graph's inputs while they are read."""
+    fast = optimize_for_inference(_model(seed=5, max_disp=32, device=device))
+    pairs = [tuple(t.to(device) for t in _images(1, 32, 64, seed=seed)) for seed in (6, 7)]
+    expected = [fast(*pair) for pair in pairs]
+    assert not torch.equal(*expected) and fast.graph_shapes == [(1, 3, 32, 64)]
+    streams = [torch.cuda.Stream(), torch.cuda.Stream()]
+    torch.cuda.synchronize()
+    outputs = []
+    for i in range(8):
+        with torch.cuda.stream(streams[i % 2]):
+            outputs.append(fast(*pairs[i % 2]))
+    torch.cuda.synchronize()
+    for i, out in enumerate(outputs):
+        assert torch.equal(out, expected[i % 2]), i
+
+
 def test_inputs_that_require_grad_and_moves_that_move_nothing():
     """The output has no gradient, so images that require grad are refused (not silently cut off);
     a .to() that leaves the weights where they are keeps the captured graphs (a stand-in entry here)."""

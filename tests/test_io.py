@@ -77,19 +77,26 @@ def test_read_image_gray_to_rgb_and_rejects_corrupt(tmp_path):
 
 
 @pytest.mark.parametrize("magic, maxval, channels", [(b"P5", 4095, 1), (b"P6", 1023, 3), (b"P5", 100, 1),
-                                                      (b"P5", 255, 1), (b"P6", 65535, 3)])
+                                                      (b"P5", 255, 1), (b"P6", 65535, 3), (b"P2", 100, 1),
+                                                      (b"P3", 100, 3), (b"P2", 4095, 1), (b"P3", 1023, 3)])
 def test_pgm_and_ppm_are_scaled_by_their_maxval(tmp_path, magic, maxval, channels):
-    """OpenCV returns a PGM/PPM's samples as stored: a 12-bit PGM (maxval 4095) would read almost black."""
+    """OpenCV returns a binary PGM/PPM's samples as stored (a 12-bit PGM, maxval 4095, would read almost
+    black), and an ASCII one's too above maxval 255; ASCII ones up to 255 it scales itself."""
     rng = np.random.default_rng(0)
     samples = rng.integers(0, maxval + 1, size=(3, 5, channels))
     samples.flat[:2] = 0, maxval
-    dtype = ">u2" if maxval > 255 else "u1"
     header = magic + b"\n# a comment\n5 3\n" + str(maxval).encode() + b"\n"
-    (tmp_path / "image.pnm").write_bytes(header + samples.astype(dtype).tobytes())
+    if magic in (b"P2", b"P3"):
+        data = " ".join(map(str, samples.flatten())).encode() + b"\n"
+    else:
+        data = samples.astype(">u2" if maxval > 255 else "u1").tobytes()
+    (tmp_path / "image.pnm").write_bytes(header + data)
     image = io.read_image(tmp_path / "image.pnm")
     expected = np.rint(samples * 255 / maxval)
     if maxval == 65535:
         expected = samples // 257  # as a 16-bit PNG is read
+    elif magic in (b"P2", b"P3") and maxval < 255:
+        expected = samples * 255 // maxval  # OpenCV's own scaling, rounding down
     assert image.dtype == np.uint8 and image.shape == (3, 5, 3)
     assert np.array_equal(image, np.broadcast_to(expected, (3, 5, 3)).astype(np.uint8))
     assert image.flat[0] == 0 and image.max() == 255
@@ -123,22 +130,30 @@ def test_failed_write_keeps_the_old_file_and_leaves_no_temporary(tmp_path):
     assert [p.name for p in tmp_path.iterdir()] == ["out.npy"]
 
 
-def test_a_write_keeps_the_mode_of_the_file_it_replaces_and_writes_through_a_link(tmp_path):
+def test_a_write_keeps_the_mode_of_the_file_it_replaces_and_replaces_a_link(tmp_path):
     target = tmp_path / "out.npy"
     io.write_npy(target, np.ones(3))
     assert target.stat().st_mode & 0o777 == 0o666 & ~io._umask()
     target.chmod(0o600)
+    io.write_npy(target, np.zeros(3))
+    assert target.stat().st_mode & 0o777 == 0o600
     link = tmp_path / "link.npy"
     link.symlink_to(target)
-    io.write_npy(link, np.zeros(3))
-    assert link.is_symlink() and np.array_equal(io.read_npy(target), np.zeros(3))
-    assert target.stat().st_mode & 0o777 == 0o600
+    io.write_npy(link, np.full(3, 2.0))  # the link is replaced; the file it named is left as it was
+    assert not link.is_symlink() and np.array_equal(io.read_npy(link), np.full(3, 2.0))
+    assert np.array_equal(io.read_npy(target), np.zeros(3))
 
 
-def test_umask_is_read_without_changing_it():
+def test_umask_is_read_without_changing_it(monkeypatch):
+    """Setting the umask to read it would, for a moment, give other threads' new files mode 0666."""
     old = os.umask(0o027)
     try:
-        assert io._umask() == 0o027 and os.umask(0o027) == 0o027
+        def refuse(mask):
+            raise AssertionError("the umask was set")
+
+        with monkeypatch.context() as patch:
+            patch.setattr(os, "umask", refuse)
+            assert io._umask() == 0o027
     finally:
         os.umask(old)
 

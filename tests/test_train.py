@@ -72,9 +72,20 @@ def test_resume_runs_no_code_from_the_state_and_reads_states_of_the_older_format
         train(TrainConfig("procedural", str(tmp_path), resume=True, **config))
     assert not marker.exists()
     name, keys, *rest = state["rng"]["numpy"]
+    # numpy arrays other than the RNG's 624 uint32 keys are refused even in the older layout: numpy's own
+    # unpickling would build arrays of any dtype (an object dtype over the file's bytes reads any memory).
+    for other in (np.array(keys, dtype=np.uint64), np.array(keys[:10], dtype=np.uint32), np.array([None] * 624)):
+        torch.save({**state, "rng": {**state["rng"], "numpy": (name, other, *rest)}}, tmp_path / STATE_FILE)
+        with pytest.raises(ValueError, match="--resume: cannot read .*train_state.pt: "):
+            train(TrainConfig("procedural", str(tmp_path), resume=True, **config))
     older = {**state, "rng": {**state["rng"], "numpy": (name, np.array(keys, dtype=np.uint32), *rest)}}
     torch.save(older, tmp_path / STATE_FILE)
     assert train(TrainConfig("procedural", str(tmp_path), resume=True, **{**config, "max_steps": 2}))["step"] == 2
+    torch.save(older, tmp_path / STATE_FILE)
+    trainer = Trainer(TrainConfig("procedural", str(tmp_path), resume=True, **{**config, "max_steps": 2}))
+    np.random.seed(123)
+    trainer.load_state()
+    assert np.random.get_state()[1].tolist() == keys  # numpy's RNG as the older state held it
 
 
 def test_a_new_run_replaces_no_files_and_a_bad_state_is_reported(tmp_path):

@@ -224,7 +224,7 @@ def _read(source) -> dict:
     except Exception as exc:
         hint = (f"; {STATE_FILE} is a training state, for dcvsm train --resume: load best.pt or final.pt "
                 "from its folder" if os.path.basename(name.strip("'\"")) == STATE_FILE else "")
-        raise ValueError(f"cannot read checkpoint {name}: {_load_error(exc)}{hint}") from exc
+        raise ValueError(f"cannot read checkpoint {name}: {load_error(exc)}{hint}") from exc
     if not isinstance(data, dict):
         raise ValueError(f"checkpoint {name} holds a {type(data).__name__}, not a dict")
     return data
@@ -240,7 +240,7 @@ def _with_model_entry(data: dict) -> dict:
     return data
 
 
-def _load_error(exc: Exception) -> str:
+def load_error(exc: Exception) -> str:
     """What a failed torch.load means, in one line (its own message is a page, with advice to load unsafely)."""
     # "Unsupported global: GLOBAL x.y was not an allowed global" or, for os, subprocess and the like,
     # "Trying to load unsupported GLOBAL posix.system whose module posix is blocked".

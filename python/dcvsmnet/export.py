@@ -197,9 +197,9 @@ def export_onnx(model: DCVSMNet, path, height: int, width: int, *, batch: int = 
     """Writes `model` as an ONNX file for inputs of one fixed size.
 
     model: a DCVSMNet (any variant, device, dtype, mode, or torch.compile'd; it is copied, not changed); path: the .onnx
-    file (its folder must exist; an existing file is replaced atomically, and only on success);
+    file (missing folders are made; an existing file is replaced atomically, and only on success);
     height, width: positive multiples of 32; batch: the fixed batch size; opset: the ai.onnx opset,
-    18 up to the newest that the installed onnx knows.
+    18 up to the newest that the installed onnx knows and the installed onnxruntime (if any) loads.
     The graph: inputs `left`, `right` float32 [batch, 3, height, width] (normalised images), output
     `disparity` float32 [batch, height, width], the eval-mode disparity. It passes `onnx.checker`
     (full check, with shape inference) before it is written. Returns the path.

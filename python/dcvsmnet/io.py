@@ -27,10 +27,10 @@ class UnreadableFileError(ValueError):
 @contextlib.contextmanager
 def atomic_output(path, mode: str = "wb"):
     """Yields a file object on a temporary file beside `path`; renames it onto `path` on success and
-    removes it, and the parent folders it made, on failure."""
+    removes it, and the parent folders it made, on failure. The new file keeps the permissions of the
+    one it replaces. A symlink at `path` is replaced, not written through: following it would let a link
+    planted in a shared folder redirect the write."""
     path = pathlib.Path(path)
-    if path.is_symlink():  # write the file it points to, as `>` in a shell does, not over the link
-        path = path.resolve()
     if path.is_dir():  # else os.replace fails at the end, naming the temporary file
         raise IsADirectoryError(f"{path}: is a folder, not a file to write")
     check_parent_folders(path)  # else mkdir says "File exists"
@@ -82,7 +82,7 @@ def _new_file_mode(path: pathlib.Path) -> int:
     """The permissions of the file replacing `path`: those of the file it replaces, else what a new file
     gets under the process's umask."""
     with contextlib.suppress(OSError):
-        if path.is_file():
+        if path.is_file() and not path.is_symlink():
             return stat.S_IMODE(path.stat().st_mode)
     return 0o666 & ~_umask()
 
@@ -148,7 +148,7 @@ def read_image(path) -> np.ndarray:
     (a 12-bit PGM has maxval 4095); an alpha channel is dropped."""
     image = _decode(path)
     maxval = _netpbm_maxval(path)
-    if maxval is not None and maxval not in (255, 65535):  # OpenCV returns the samples unscaled
+    if maxval is not None and maxval not in (255, 65535):  # OpenCV returns these samples unscaled
         scaled = np.rint(np.minimum(image, maxval).astype(np.float64) * 255 / maxval)
         image = scaled.astype(np.uint8)
     elif image.dtype == np.uint16:
@@ -166,12 +166,15 @@ _NETPBM_HEADER = re.compile(rb"P[2356](?:\s+|#[^\n]*\n)+(?:\d+(?:\s+|#[^\n]*\n)+
 
 
 def _netpbm_maxval(path) -> int | None:
-    """The maxval of a PGM/PPM file (P2, P3, P5, P6), else None. Comments may sit between the fields."""
+    """The maxval of a PGM/PPM file whose samples OpenCV returns as stored, else None: binary ones (P5,
+    P6), and ASCII ones (P2, P3) above 255 (those up to 255 it scales to 0..255 itself). Comments may sit
+    between the header's fields."""
     with contextlib.suppress(OSError):
         with open(path, "rb") as f:
             match = _NETPBM_HEADER.match(f.read(4096))
         if match and int(match.group(1)) > 0:
-            return int(match.group(1))
+            maxval = int(match.group(1))
+            return maxval if match.group(0)[:2] in (b"P5", b"P6") or maxval > 255 else None
     return None
 
 

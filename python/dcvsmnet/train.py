@@ -34,8 +34,8 @@ import numpy as np
 import torch
 import torch.distributed as dist
 
-from . import io
-from .checkpoint import STATE_FILE, load_checkpoint, save_checkpoint  # STATE_FILE: everything needed to resume
+from . import _numpy_state, io
+from .checkpoint import STATE_FILE, load_checkpoint, load_error, save_checkpoint  # STATE_FILE: everything needed to resume
 from .config import DCVSMNetConfig, check_max_disp_fits
 from .datasets import kitti_layout, list_samples, load_sample
 from .evaluate import PROTOCOLS, crop_sample
@@ -514,7 +514,7 @@ class Trainer:
             "step": self.step, "epoch": self.epoch, "position": self.position,
             "best_epe": self.best_epe, "history": self.history, "pending_losses": self.pending_losses,
             "data_files": self.data_files,
-            "rng": {"torch": torch.get_rng_state(), "numpy": _numpy_rng_state(), "python": random.getstate(),
+            "rng": {"torch": torch.get_rng_state(), "numpy": _numpy_state.rng_state(), "python": random.getstate(),
                     "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else None},
         }
 
@@ -532,7 +532,7 @@ class Trainer:
         try:
             state = _load_state_file(path)
         except Exception as exc:
-            raise ValueError(f"--resume: cannot read {path}: {exc}") from exc
+            raise ValueError(f"--resume: cannot read {path}: {load_error(exc)}") from exc
         optional = {"data_files"}  # states saved before it was added have none
         missing = sorted(self.state().keys() - optional - (state.keys() if isinstance(state, dict) else set()))
         if missing:
@@ -558,8 +558,7 @@ class Trainer:
         self.pending_losses = state["pending_losses"]
         rng = state["rng"]
         torch.set_rng_state(rng["torch"])
-        name, keys, *rest = rng["numpy"]
-        np.random.set_state((name, np.asarray(keys, dtype=np.uint32), *rest))
+        _numpy_state.set_rng_state(rng["numpy"])
         random.setstate(rng["python"])
         if rng["cuda"] is not None and torch.cuda.is_available() and len(rng["cuda"]) == torch.cuda.device_count():
             torch.cuda.set_rng_state_all(rng["cuda"])
@@ -688,22 +687,15 @@ def _plain(value):
     return json.loads(json.dumps(value))
 
 
-def _numpy_rng_state() -> tuple:
-    """numpy's global RNG state with its key array as a list of ints, so that the training state loads
-    with torch.load(weights_only=True): an unpickler that runs no code from a shared run folder."""
-    name, keys, *rest = np.random.get_state()
-    return (name, keys.tolist(), *rest)
-
-
 def _load_state_file(path) -> dict:
+    """The training state at `path`, read by torch's weights-only unpickler (no code from the file
+    runs); states of the older layout through `_numpy_state.old_layout`."""
     try:
         return torch.load(path, map_location="cpu", weights_only=True)
-    except pickle.UnpicklingError:
-        # States saved before _numpy_rng_state held numpy's key array itself: allow exactly the numpy
-        # names a plain array needs, and nothing that runs code.
-        multiarray = getattr(np, "_core", None) or np.core  # numpy 2 renamed numpy.core
-        allowed = [np.ndarray, np.dtype, multiarray.multiarray._reconstruct, type(np.dtype(np.uint32))]
-        with torch.serialization.safe_globals(allowed):
+    except pickle.UnpicklingError as error:
+        if "numpy" not in str(error):
+            raise
+        with _numpy_state.old_layout():
             return torch.load(path, map_location="cpu", weights_only=True)
 
 
