@@ -8,6 +8,7 @@ from __future__ import annotations
 import copy
 import dataclasses
 
+import numpy as np
 import pytest
 import torch
 
@@ -371,6 +372,9 @@ def test_config_errors_point_the_way():
     with pytest.raises(ValueError, match=r"unknown config entries \['name'\]"):
         dcvsmnet.DCVSMNetConfig.from_dict({**config, "name": "x"})
     assert dcvsmnet.DCVSMNetConfig.from_dict(config) == dcvsmnet.VARIANTS["baseline"]
+    assert DCVSMNet.from_config("baseline", ops="reference").config == dcvsmnet.VARIANTS["baseline"]
+    held = dcvsmnet.DCVSMNetConfig(max_disp=np.int64(96))  # a range computed with numpy
+    assert held.max_disp == 96 and type(held.max_disp) is int
 
 
 def test_unknown_variant_name():

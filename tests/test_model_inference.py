@@ -102,11 +102,17 @@ def test_exact_multiple_of_32_is_not_padded(model):
 
 
 def test_predict_restores_train_mode(model):
+    """Each module's own: fine-tuning with frozen BatchNorm keeps those layers in eval mode."""
     left, right = _pair(1, 32, 32, seed=3)
     model.train()
+    frozen = [m for m in model.modules() if isinstance(m, torch.nn.modules.batchnorm._BatchNorm)]
+    for bn in frozen:
+        bn.eval()
     try:
         out = predict(model, left[0], right[0])
         assert model.training and out.shape == (32, 32)
+        assert frozen and not any(bn.training for bn in frozen)
+        assert all(m.training for m in model.modules() if m not in frozen)
     finally:
         model.eval()
 

@@ -105,6 +105,8 @@ def test_loss_rejects_mismatched_shapes():
         disparity_loss(torch.ones(1, 8, 8), torch.ones(1, 4, 4), torch.ones(1, 8, 8))
     with pytest.raises(ValueError, match="max_disp must be a positive number, got -5"):
         disparity_loss(torch.ones(1, 8, 8), torch.ones(1, 2, 2), torch.ones(1, 8, 8), max_disp=-5)
+    with pytest.raises(ValueError, match="gt must be a torch.Tensor .*got ndarray"):
+        disparity_loss(torch.ones(1, 8, 8), torch.ones(1, 2, 2), np.ones((1, 8, 8)))
 
 
 def test_quarter_ground_truth_is_cv2_nearest_resize():
@@ -169,3 +171,15 @@ def test_metrics_reject_bad_arguments():
         d1_error(torch.ones(1, 4, 4), torch.ones(1, 4, 4), torch.ones(1, 4, 4))
     with pytest.raises(ValueError, match="gt must be a torch.Tensor or a numpy array, got list"):
         bad_pixel_rate(torch.ones(1, 4), [[1.0] * 4], torch.ones(1, 4, dtype=torch.bool), 2.0)
+    for threshold in (float("nan"), -1.0, float("inf"), True, "2"):
+        with pytest.raises(ValueError, match="threshold must be a finite number >= 0"):
+            bad_pixel_rate(torch.ones(1, 4), torch.ones(1, 4), torch.ones(1, 4, dtype=torch.bool), threshold)
+
+
+def test_metrics_of_integer_disparities_do_not_wrap_around():
+    """An estimate 1 against a ground truth 5 is 4 px off in uint8 too (1 - 5 would wrap to 252)."""
+    est, gt = np.array([[1, 9]], np.uint8), np.array([[5, 9]], np.uint8)
+    mask = np.ones((1, 2), bool)
+    assert end_point_error(est, gt, mask).item() == 2.0
+    assert bad_pixel_rate(est, gt, mask, 3).item() == 0.5
+    assert d1_error(est.astype(np.int16), gt.astype(np.int16), mask).item() == 0.5

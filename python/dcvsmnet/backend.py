@@ -44,6 +44,6 @@ def get_ops(ops: str | OpSet = "ext") -> OpSet:
     if missing:
         raise ImportError(
             f"ops={ops!r}: {_MODULES[ops]!r} lacks {', '.join(missing)} "
-            "(is the extension built? ops='reference' runs without it)"
+            "(is the extension built? see the README's install step)"
         )
     return OpSet(ops, *(getattr(module, name) for name in OP_NAMES))

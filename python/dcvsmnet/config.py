@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import numbers
 from dataclasses import asdict, dataclass, fields
 
 from .cost_volumes import COST_VOLUMES
@@ -53,8 +54,9 @@ class DCVSMNetConfig:
                 f"coupling_scales must be an int in 0..{limit} for {len(volumes)} cost volume(s), "
                 f"got {self.coupling_scales!r}"
             )
-        if isinstance(self.max_disp, bool) or not isinstance(self.max_disp, int):
+        if isinstance(self.max_disp, bool) or not isinstance(self.max_disp, numbers.Integral):
             raise ValueError(f"max_disp must be an int, got {type(self.max_disp).__name__} {self.max_disp!r}")
+        object.__setattr__(self, "max_disp", int(self.max_disp))  # a numpy integer, as a plain int
         if self.max_disp <= 0 or self.max_disp % DISPARITY_STRIDE:
             raise ValueError(f"max_disp must be a positive multiple of {DISPARITY_STRIDE}, got {self.max_disp!r}")
 

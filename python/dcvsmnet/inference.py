@@ -92,7 +92,7 @@ def predict(model: DCVSMNet, left, right, *, pad: str = "zeros"):
 
     left, right: uint8 arrays or tensors [H, W, 3] or [B, H, W, 3] (as images are read), or floating
     tensors/arrays [3, H, W] or [B, 3, H, W] with values in [0, 1]. They are ImageNet-normalised,
-    padded at the top and right to multiples of 32, run through `model` in eval mode (its mode is
+    padded at the top and right to multiples of 32, run through `model` in eval mode (each module's mode is
     restored after, so a model in train mode is not to be shared by threads: call .eval() first) and
     cropped back. pad: one of `PADDINGS`; "zeros" is the authors' KITTI test.
     Returns [H, W] or [B, H, W] float32: a numpy array for numpy input, else a tensor on left's device.
@@ -110,12 +110,13 @@ def predict(model: DCVSMNet, left, right, *, pad: str = "zeros"):
     # Pad after normalising: "zeros" is 0 in network units, as in their KITTI loader.
     mode = "constant" if pad == "zeros" else pad
     lt, rt = (F.pad(normalize(t.to(param.device)), (0, pad_w, pad_h, 0), mode=mode) for t in (lt, rt))
-    was_training = model.training
+    modes = [(m, m.training) for m in model.modules()]  # each: a frozen BatchNorm stays in eval mode
     model.eval()
     try:
         disparity = model(lt.to(param.dtype), rt.to(param.dtype))
     finally:
-        model.train(was_training)
+        for module, training in modes:
+            module.training = training
     disparity = disparity[:, pad_h:, :w]
     disparity = disparity if batched else disparity[0]
     if isinstance(left, np.ndarray):

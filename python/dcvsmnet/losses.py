@@ -44,6 +44,9 @@ def disparity_loss(full: torch.Tensor, quarter: torch.Tensor, gt: torch.Tensor,
     """
     if isinstance(max_disp, bool) or not isinstance(max_disp, (int, float)) or not max_disp > 0:
         raise ValueError(f"max_disp must be a positive number, got {max_disp!r}")
+    for name, t in (("full", full), ("quarter", quarter), ("gt", gt), ("gt_quarter", gt_quarter)):
+        if not isinstance(t, torch.Tensor) and not (name == "gt_quarter" and t is None):
+            raise ValueError(f"{name} must be a torch.Tensor (the loss is differentiated), got {type(t).__name__}")
     if gt_quarter is None:
         gt_quarter = quarter_ground_truth(gt)
     for name, est, ref in (("full", full, gt), ("quarter", quarter, gt_quarter)):

@@ -12,6 +12,9 @@ comparison) and makes the EPE NaN.
 
 from __future__ import annotations
 
+import math
+import numbers
+
 import numpy as np
 import torch
 
@@ -34,7 +37,8 @@ def _per_image_mean(est, gt, mask, error_fn) -> torch.Tensor:
     if est.dim() == 2:
         est, gt, mask = est[None], gt[None], mask[None]
     dtype = torch.promote_types(est.dtype, torch.float32)
-    values = [error_fn(e[m], g[m]).to(dtype).mean() for e, g, m in zip(est, gt, mask) if m.any()]
+    # In float before subtracting: integer disparities (uint8, SGBM's int16) would wrap around.
+    values = [error_fn(e[m].to(dtype), g[m].to(dtype)).to(dtype).mean() for e, g, m in zip(est, gt, mask) if m.any()]
     return torch.stack(values).mean() if values else est.new_tensor(float("nan"), dtype=dtype)
 
 
@@ -58,4 +62,6 @@ def d1_error(est, gt, mask) -> torch.Tensor:
 
 def bad_pixel_rate(est, gt, mask, threshold: float) -> torch.Tensor:
     """bad-threshold (bad-1, bad-2, bad-3 ...): fraction of pixels whose error exceeds `threshold` px."""
+    if isinstance(threshold, bool) or not isinstance(threshold, numbers.Real) or not 0 <= threshold < math.inf:
+        raise ValueError(f"threshold must be a finite number >= 0 (pixels), got {threshold!r}")
     return _per_image_mean(est, gt, mask, lambda e, g: ~((e - g).abs() <= threshold))

@@ -8,7 +8,7 @@ from torch import nn
 from .aggregation import CostBranch
 from .backend import OpSet, get_ops
 from .blocks import Conv3d, ConvBnAct
-from .config import DCVSMNetConfig
+from .config import DCVSMNetConfig, get_variant
 from .features import FeatureExtractor, Features
 from .head import ContextNet, regress
 
@@ -51,7 +51,9 @@ class DCVSMNet(nn.Module):
         self.batch_views = False
 
     @classmethod
-    def from_config(cls, config: DCVSMNetConfig, ops: str | OpSet = "ext") -> "DCVSMNet":
+    def from_config(cls, config: DCVSMNetConfig | str, ops: str | OpSet = "ext") -> "DCVSMNet":
+        """The network of a config or a `VARIANTS` name."""
+        config = get_variant(config)
         return cls(config.cost_volumes, config.max_disp, config.coupling_scales, ops)
 
     def forward(self, left: torch.Tensor, right: torch.Tensor):
