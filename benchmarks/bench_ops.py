@@ -1,7 +1,8 @@
 """Each op at the KITTI working size (B=1, 384x1248 input: 96x312 features, 48 disparities), forward
 and forward+backward, three implementations side by side in one run: the reference loop
 (`dcvsm_ext.reference`, the authors' formulation), the best pure-PyTorch formulation we could write
-(`torch_formulations.py`) and the fused op (`dcvsm_ext`). Each result, and each gradient, is checked after timing against the float64 reference.
+(`torch_formulations.py`) and the fused op (`dcvsm_ext`). Each result, and each gradient, is checked
+after timing against the float64 reference.
 
     pytest benchmarks/bench_ops.py --benchmark-json=ops.json && python benchmarks/speedup_table.py ops.json
 """

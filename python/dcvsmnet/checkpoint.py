@@ -223,7 +223,7 @@ def _read(source) -> dict:
         raise
     except Exception as exc:
         hint = (f"; {STATE_FILE} is a training state, for dcvsm train --resume: load best.pt or final.pt "
-                "from its folder" if os.path.basename(name.strip("'\"")) == STATE_FILE else "")
+                "from its folder" if os.path.basename(str(getattr(source, "name", source))) == STATE_FILE else "")
         raise ValueError(f"cannot read checkpoint {name}: {load_error(exc)}{hint}") from exc
     if not isinstance(data, dict):
         raise ValueError(f"checkpoint {name} holds a {type(data).__name__}, not a dict")
@@ -258,8 +258,9 @@ def load_checkpoint(source, variant: str | DCVSMNetConfig | None = None,
     """Build the model a checkpoint holds and load its weights (strictly).
 
     source: a path, or the already loaded dict: our checkpoint, the authors', or a plain state dict in
-    either's names (`torch.save(model.state_dict())`, or under a "state_dict" entry). variant: the expected variant (a `VARIANTS` name or
-    a config; its cost volumes and coupling are checked, not its max_disp). Our files store theirs, so
+    either's names (`torch.save(model.state_dict())`, or under a "state_dict" entry). variant: the
+    expected variant (a `VARIANTS` name or a config; its cost volumes and coupling are checked, not its
+    max_disp). Our files store theirs, so
     it is optional; the authors' files do not, so without it the variant is inferred from the keys
     where that is unambiguous. max_disp: the disparity range of the network built (default: the one
     the checkpoint was saved with; 192 for the authors'): the weights do not depend on it, the 3-D

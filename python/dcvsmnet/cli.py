@@ -701,7 +701,8 @@ def make_parser() -> argparse.ArgumentParser:
     p.add_argument("--height", type=int, required=True, help="input height, a multiple of 32")
     p.add_argument("--width", type=int, required=True, help="input width, a multiple of 32")
     p.add_argument("--batch", type=int, default=1, help="fixed batch size of the graph (default 1)")
-    p.add_argument("--opset", type=int, default=18, help="ONNX opset, 18 up to the newest onnx knows and onnxruntime loads (default 18)")
+    p.add_argument("--opset", type=int, default=18,
+                   help="ONNX opset, 18 up to the newest onnx knows and onnxruntime loads (default 18)")
     p.add_argument("--overwrite", action="store_true")
     add_model_options(p)
     p.set_defaults(run=export_command)

@@ -92,9 +92,9 @@ def predict(model: DCVSMNet, left, right, *, pad: str = "zeros"):
 
     left, right: uint8 arrays or tensors [H, W, 3] or [B, H, W, 3] (as images are read), or floating
     tensors/arrays [3, H, W] or [B, 3, H, W] with values in [0, 1]. They are ImageNet-normalised,
-    padded at the top and right to multiples of 32, run through `model` in eval mode (each module's mode is
-    restored after, so a model in train mode is not to be shared by threads: call .eval() first) and
-    cropped back. pad: one of `PADDINGS`; "zeros" is the authors' KITTI test.
+    padded at the top and right to multiples of 32, run through `model` in eval mode (each module's
+    mode is restored after, so a model in train mode is not to be shared by threads: call .eval()
+    first) and cropped back. pad: one of `PADDINGS`; "zeros" is the authors' KITTI test.
     Returns [H, W] or [B, H, W] float32: a numpy array for numpy input, else a tensor on left's device.
     """
     if not isinstance(model, torch.nn.Module) or next(model.parameters(), None) is None:

@@ -35,7 +35,8 @@ import torch
 import torch.distributed as dist
 
 from . import _numpy_state, io
-from .checkpoint import STATE_FILE, load_checkpoint, load_error, save_checkpoint  # STATE_FILE: everything needed to resume
+# STATE_FILE: everything needed to resume
+from .checkpoint import STATE_FILE, load_checkpoint, load_error, save_checkpoint
 from .config import DCVSMNetConfig, check_max_disp_fits
 from .datasets import kitti_layout, list_samples, load_sample
 from .evaluate import PROTOCOLS, crop_sample
