@@ -145,16 +145,10 @@ def test_fast_eval_384x1248(benchmark, device, precision_name, batch, impl):
         if impl == "reference":
             model = _reference(device)
         else:  # the graph of this shape is captured here, before the timer starts
-            switch = os.environ.get("DCVSM_CUDA_WINOGRAD")
-            os.environ["DCVSM_CUDA_WINOGRAD"] = "1" if impl in WINOGRAD else "0"
-            try:
+            with pytest.MonkeyPatch.context() as patch:  # the switch is read while the model is built
+                patch.setenv("DCVSM_CUDA_WINOGRAD", "1" if impl in WINOGRAD else "0")
                 model = optimize_for_inference(_reference(device), height=HEIGHT, width=WIDTH, batch_size=batch,
                                                **FAST[impl])
-            finally:
-                if switch is None:
-                    del os.environ["DCVSM_CUDA_WINOGRAD"]
-                else:
-                    os.environ["DCVSM_CUDA_WINOGRAD"] = switch
             benchmark.extra_info["winograd_convs"] = sum(  # CUDA: _ConvEpilogue.winograd; CPU: _WinogradConvAct
                 isinstance(m, _WinogradConvAct) or bool(getattr(m, "winograd", False)) for m in model.net.modules())
 

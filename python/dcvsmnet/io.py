@@ -129,10 +129,11 @@ def _read_bytes(path) -> bytes:
         raise UnreadableFileError(f"{path}: cannot read ({error.strerror})") from error
 
 
-def _decode(path) -> np.ndarray:
-    """The file's pixels as OpenCV decodes them (any depth and channel count; colour as BGR)."""
+def _decode(path, data: bytes | None = None) -> np.ndarray:
+    """The file's pixels as OpenCV decodes them (any depth and channel count; colour as BGR). data: the
+    file's bytes, when the caller has read them already."""
     cv2 = _cv2()
-    data = _read_bytes(path)
+    data = _read_bytes(path) if data is None else data
     try:
         image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED) if data else None
     except cv2.error as error:  # e.g. a header claiming more pixels than OpenCV decodes
@@ -146,8 +147,9 @@ def _decode(path) -> np.ndarray:
 def read_image(path) -> np.ndarray:
     """-> uint8 [H, W, 3] RGB. 16-bit images are scaled to 8 bits, and PGM/PPM images by their maxval
     (a 12-bit PGM has maxval 4095); an alpha channel is dropped."""
-    image = _decode(path)
-    maxval = _netpbm_maxval(path)
+    data = _read_bytes(path)
+    image = _decode(path, data)
+    maxval = _netpbm_maxval(data)
     if maxval is not None and maxval not in (255, 65535):  # OpenCV returns these samples unscaled
         scaled = np.rint(np.minimum(image, maxval).astype(np.float64) * 255 / maxval)
         image = scaled.astype(np.uint8)
@@ -165,16 +167,14 @@ def read_image(path) -> np.ndarray:
 _NETPBM_HEADER = re.compile(rb"P[2356](?:\s+|#[^\n]*\n)+(?:\d+(?:\s+|#[^\n]*\n)+){2}(\d+)\s")
 
 
-def _netpbm_maxval(path) -> int | None:
-    """The maxval of a PGM/PPM file whose samples OpenCV returns as stored, else None: binary ones (P5,
-    P6), and ASCII ones (P2, P3) above 255 (those up to 255 it scales to 0..255 itself). Comments may sit
-    between the header's fields."""
-    with contextlib.suppress(OSError):
-        with open(path, "rb") as f:
-            match = _NETPBM_HEADER.match(f.read(4096))
-        if match and int(match.group(1)) > 0:
-            maxval = int(match.group(1))
-            return maxval if match.group(0)[:2] in (b"P5", b"P6") or maxval > 255 else None
+def _netpbm_maxval(data: bytes) -> int | None:
+    """The maxval of a PGM/PPM file (its bytes) whose samples OpenCV returns as stored, else None: binary
+    ones (P5, P6), and ASCII ones (P2, P3) above 255 (those up to 255 it scales to 0..255 itself).
+    Comments may sit between the header's fields."""
+    match = _NETPBM_HEADER.match(data[:4096])
+    if match and int(match.group(1)) > 0:
+        maxval = int(match.group(1))
+        return maxval if match.group(0)[:2] in (b"P5", b"P6") or maxval > 255 else None
     return None
 
 

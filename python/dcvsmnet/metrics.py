@@ -37,9 +37,8 @@ def _per_image_mean(est, gt, mask, error_fn) -> torch.Tensor:
     if est.dim() == 2:
         est, gt, mask = est[None], gt[None], mask[None]
     dtype = torch.promote_types(est.dtype, torch.float32)
-    # In float before subtracting: integer disparities (uint8, SGBM's int16) would wrap around.
-    values = [error_fn(e[m].to(dtype), g[m].to(dtype)).to(dtype).mean()
-              for e, g, m in zip(est, gt, mask) if m.any()]
+    est, gt = est.to(dtype), gt.to(dtype)  # before subtracting: integer disparities would wrap around
+    values = [error_fn(e[m], g[m]).to(dtype).mean() for e, g, m in zip(est, gt, mask) if m.any()]
     return torch.stack(values).mean() if values else est.new_tensor(float("nan"), dtype=dtype)
 
 
