@@ -74,15 +74,20 @@ def test_float32_error_is_the_transforms_rounding(channels, out_channels, size, 
 
 
 @pytest.mark.parametrize("device", CUDA)
-def test_cuda_products_stay_ieee_with_tf32_on(device):
+@pytest.mark.parametrize("blas", ["cublas", "cublaslt"])
+def test_cuda_products_stay_ieee_with_tf32_on(device, blas):
     """With TF32 allowed for matmuls and convolutions the op's products still run in IEEE float32 (TF32
-    would be ~1e-3 relative off here)."""
-    before = torch.backends.cuda.matmul.allow_tf32, torch.backends.cudnn.allow_tf32
+    would be ~1e-3 relative off here), whichever BLAS library PyTorch prefers: cuBLASLt's batched GEMM
+    reads the matmul precision by a path of its own, so it is tried too."""
+    before = (torch.backends.cuda.matmul.allow_tf32, torch.backends.cudnn.allow_tf32,
+              torch.backends.cuda.preferred_blas_library())
     try:
         torch.backends.cuda.matmul.allow_tf32 = torch.backends.cudnn.allow_tf32 = True
+        torch.backends.cuda.preferred_blas_library(blas)
         relative = float32_relative_error(*LAYERS[2], device)
     finally:
-        torch.backends.cuda.matmul.allow_tf32, torch.backends.cudnn.allow_tf32 = before
+        torch.backends.cuda.matmul.allow_tf32, torch.backends.cudnn.allow_tf32 = before[:2]
+        torch.backends.cuda.preferred_blas_library(before[2])
     assert relative < 2e-5, relative
 
 
