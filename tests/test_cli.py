@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 import torch
 
+import dcvsmnet
 from dcvsmnet import cli, io
 from dcvsmnet.cli import main
 
@@ -111,7 +112,10 @@ def test_infer_one_pair_each_format(tmp_path, capsys, suffix):
                        capsys)
     assert code == 0, err
     disparity = io.read_disparity(out)
-    assert disparity.shape == (64, 96) and np.isfinite(disparity).all()
+    # What the API gives for the pair in this order (swapped views give a median 1.5 px off here);
+    # a KITTI .png rounds to 1/256 px.
+    expected = dcvsmnet.predict(dcvsmnet.load_pretrained(max_disp=64), io.read_image(left), io.read_image(right))
+    np.testing.assert_allclose(disparity, expected, rtol=0, atol=0.5 / 256 + 1e-6 if suffix == ".png" else 1e-6)
     assert io.read_image(tmp_path / "c.png").shape == (64, 96, 3)
 
 

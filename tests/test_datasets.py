@@ -50,11 +50,13 @@ def design(k: int) -> Design:
 
 
 def stub_predictor(designs):
-    """(left, right) -> gt + err; the left image's gray value is the image's number + 1."""
+    """(left, right) -> gt + err; the left image's gray value is the image's number + 1 (the right
+    one's 100 more: a swap of the two views fails here)."""
     calls = []
 
     def predictor(left, right):
         assert left.dtype == np.uint8 and left.shape == (H, W, 3) and right.shape == left.shape
+        assert (right.astype(int) - left == RIGHT_OFFSET).all(), "the views came in the wrong order"
         d = designs[int(left[0, 0, 0]) - 1]
         calls.append(int(left[0, 0, 0]) - 1)
         return np.where(d.gt > 0, d.gt + d.err, 1000.0).astype(np.float32)  # 1000: must be ignored
@@ -71,10 +73,16 @@ def write_png(path: pathlib.Path, array: np.ndarray) -> pathlib.Path:
     return path
 
 
+RIGHT_OFFSET = 100  # sample k's left image is gray k + 1, its right image k + 101
+
+
+def view(k: int, right: bool, gray=False) -> np.ndarray:
+    return np.full((H, W) if gray else (H, W, 3), k + 1 + RIGHT_OFFSET * right, np.uint8)
+
+
 def pair(folder_left: pathlib.Path, folder_right: pathlib.Path, name: str, k: int, gray=False):
-    image = np.full((H, W) if gray else (H, W, 3), k + 1, np.uint8)
-    write_png(folder_left / name, image)
-    write_png(folder_right / name, image)
+    write_png(folder_left / name, view(k, False, gray))
+    write_png(folder_right / name, view(k, True, gray))
 
 
 def kitti16(gt: np.ndarray) -> np.ndarray:
@@ -114,8 +122,8 @@ def write_middlebury(root: pathlib.Path, count: int = 2, resolution: str = "H") 
     designs = [design(k) for k in range(count)]
     for k, d in enumerate(designs):
         scene = root / f"training{resolution}" / MIDDLEBURY_SCENES[k]
-        for view in ("im0.png", "im1.png"):
-            write_png(scene / view, np.full((H, W, 3), k + 1, np.uint8))
+        write_png(scene / "im0.png", view(k, False))
+        write_png(scene / "im1.png", view(k, True))
         io.write_pfm(scene / "disp0GT.pfm", np.where(d.gt > 0, d.gt, np.inf))
         write_png(scene / "mask0nocc.png", middlebury_mask(d))
         (scene / "calib.txt").write_text(f"cam0=[1 0 48; 0 1 32; 0 0 1]\ncam1=[1 0 48; 0 1 32; 0 0 1]\n"
@@ -133,8 +141,8 @@ def write_eth3d(root: pathlib.Path, count: int = 2) -> list[Design]:
     designs = [design(k) for k in range(count)]
     for k, d in enumerate(designs):
         scene = root / "two_view_training" / ETH3D_SCENES[k]
-        write_png(scene / "im0.png", np.full((H, W), k + 1, np.uint8))
-        write_png(scene / "im1.png", np.full((H, W), k + 1, np.uint8))
+        write_png(scene / "im0.png", view(k, False, gray=True))
+        write_png(scene / "im1.png", view(k, True, gray=True))
         gt_home = root / "two_view_training_gt" / ETH3D_SCENES[k] if k == 0 else scene
         gt_home.mkdir(parents=True, exist_ok=True)
         io.write_pfm(gt_home / "disp0GT.pfm", np.where(d.gt > 0, d.gt, np.inf))
@@ -191,7 +199,8 @@ def test_each_layout_lists_and_loads_its_samples(tmp_path, dataset):
         data = load_sample(sample)
         d = designs[k]
         assert data["left"].dtype == np.uint8 and data["left"].shape == (H, W, 3)
-        assert (data["left"] == k + 1).all() and (data["right"] == k + 1).all()  # ETH3D's gray -> 3 channels
+        assert (data["left"] == k + 1).all()  # ETH3D's gray -> 3 channels
+        assert (data["right"] == k + 1 + RIGHT_OFFSET).all()
         assert data["disparity"].dtype == np.float32
         assert np.array_equal(data["disparity"], d.gt)  # inf (Middlebury, ETH3D) and KITTI's 0 -> 0
         assert data["nonoccluded"].dtype == bool

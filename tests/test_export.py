@@ -75,11 +75,11 @@ def test_export_ops_reproduce_authors_vectors(upstream, key, op, arg_names, out_
 
 def test_export_ops_check_arguments_as_the_reference_does():
     left = torch.randn(1, 6, 2, 5, dtype=torch.float64)
-    with pytest.raises(ValueError, match="num_groups"):
+    with pytest.raises(ValueError, match=r"num_groups \(4\) must divide the channel count C \(6\)"):
         EXPORT_OPS.gwc_volume(left, left, 4, 4)
-    with pytest.raises(ValueError, match="k"):
+    with pytest.raises(ValueError, match=r"k \(4\) must be at most the number of disparities D \(3\)"):
         EXPORT_OPS.topk_regression(torch.randn(1, 3, 2, 2), 4)
-    with pytest.raises(ValueError, match="weights"):
+    with pytest.raises(ValueError, match=r"weights must be \[B, 9, 4h, 4w\] = \[1, 9, 8, 8\]"):
         EXPORT_OPS.context_upsample(torch.randn(1, 1, 2, 2), torch.randn(1, 9, 8, 7))
 
 
@@ -168,6 +168,28 @@ def test_onnxruntime_matches_pytorch_eval(exported):
     assert (with_export_ops - expected).abs().max().item() <= 1e-4
     assert expected.std() > 0.1, "a constant disparity map would not test much"
     assert (expected[0] - expected[1]).abs().max() > 0.1, "the two pairs should give different maps"
+
+
+def test_exported_topk_ranks_equal_costs_as_the_reference(tmp_path):
+    """ONNX's TopK puts the lower index first among equal values, as the reference's stable sort does;
+    torch.topk in PyTorch itself promises no order, so the exported graph is what is checked here."""
+    _requires_onnx()
+    ort = pytest.importorskip("onnxruntime")
+
+    class TopK(torch.nn.Module):
+        def forward(self, cost):
+            return EXPORT_OPS.topk_regression(cost, TOP_K)
+
+    tied = torch.randint(0, 3, (2, 48, 5, 7), generator=torch.Generator().manual_seed(3)).float()
+    path = tmp_path / "topk.onnx"
+    with torch.no_grad(), export._quiet_exporter():
+        torch.onnx.export(TopK().eval(), (tied,), dynamo=True, opset_version=export.DEFAULT_OPSET,
+                          external_data=False, input_names=["cost"]).save(str(path))
+    session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    actual = torch.from_numpy(session.run(None, {"cost": tied.numpy()})[0])
+    expected = reference.topk_regression(tied, TOP_K)
+    assert expected.unique().numel() > 10, "the ties should pick many different disparities"
+    torch.testing.assert_close(actual, expected, rtol=0, atol=1e-5)
 
 
 def test_exportable_copy_is_an_eval_copy(exported):

@@ -569,7 +569,9 @@ def test_cuda_graph_cache(device):
         assert len(fast._graphs) == 2  # full: ran eagerly
     finally:
         torch.backends.cudnn.allow_tf32 = tf32
-    fast.float()  # any move of the weights drops the graphs
+    fast.float()  # a .to() that moves nothing keeps them (test_inputs_that_require_grad_and_moves_that_move_nothing)
+    assert fast.graph_shapes == [(1, 3, 32, 64), (2, 3, 32, 64)]
+    fast.double()  # a move of the weights drops them
     assert fast.graph_shapes == []
 
 

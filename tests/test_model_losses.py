@@ -142,6 +142,17 @@ def test_metrics_by_hand_per_image_then_mean():
         assert bad_pixel_rate(read_only_big_endian, numpy[1], numpy[2], 2.0).item() == pytest.approx((1 / 3 + 1) / 2)
 
 
+def test_an_error_exactly_on_a_threshold_is_not_counted():
+    """D1 is "> 3 px and > 5 %", bad-x is "> x": errors of exactly 3 px, 5 % and x px are right."""
+    gt = torch.tensor([[10.0, 10.0, 100.0, 100.0]])
+    est = torch.tensor([[13.0, 12.0, 105.0, 105.5]])  # errors 3, 2, 5 (5 % of 100), 5.5 (5.5 %): exact in float32
+    mask = valid_mask(gt)
+    assert d1_error(est, gt, mask).item() == pytest.approx(1 / 4)
+    assert bad_pixel_rate(est, gt, mask, 2.0).item() == pytest.approx(3 / 4)
+    assert bad_pixel_rate(est, gt, mask, 3.0).item() == pytest.approx(2 / 4)
+    assert bad_pixel_rate(est, gt, mask, 5.5).item() == 0
+
+
 def test_a_nan_estimate_counts_as_wrong():
     gt = torch.tensor([[[10.0, 10.0, 10.0, 10.0]]])
     est = torch.tensor([[[float("nan"), 10.0, 10.0, 10.0]]])

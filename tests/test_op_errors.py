@@ -134,7 +134,8 @@ def test_double_backward_raises_instead_of_giving_zeros(op, args):
     reference_out = getattr(reference, op)(*args)  # which has it
     first = reference_out[0] if isinstance(reference_out, tuple) else reference_out
     (grad,) = torch.autograd.grad(first.pow(2).sum(), args[0], create_graph=True)
-    torch.autograd.grad(grad.pow(2).sum(), args[0], allow_unused=True)
+    (second,) = torch.autograd.grad(grad.pow(2).sum(), args[0])
+    assert second.abs().sum() > 0
 
 
 @pytest.mark.parametrize("flags, args, code, text", [

@@ -300,4 +300,14 @@ def test_empty_batch():
     args, _ = make_inputs("gwc_volume", dict(b=1, c=4, g=2, d=3, h=2, w=5), torch.float32, "cpu")
     left, right = args[0][:0], args[1][:0]
     assert dcvsm_ext.gwc_volume(left, right, 3, 2).shape == (0, 2, 3, 2, 5)
-    assert dcvsm_ext.has_cuda() in (True, False)
+
+
+def test_every_raw_op_has_a_cpu_kernel_and_a_cuda_one_exactly_when_has_cuda():
+    """has_cuda() looks at one op: every other one must agree, and a CPU-only torch has none."""
+    names = [n for n in torch._C._dispatch_get_all_op_names() if n.startswith("dcvsm_ext::")]
+    assert len(names) == 14, names
+    for name in names:
+        assert torch._C._dispatch_has_kernel_for_dispatch_key(name, "CPU"), name
+        assert torch._C._dispatch_has_kernel_for_dispatch_key(name, "CUDA") == dcvsm_ext.has_cuda(), name
+    if torch.version.cuda is None:
+        assert not dcvsm_ext.has_cuda()

@@ -251,11 +251,11 @@ def test_empty_batch(op):
     assert all(g.numel() == 0 for g in grads)
 
 
-def test_zero_channels_give_a_zero_volume():
+def test_zero_channels_are_refused_as_on_the_cpu():
     left = torch.empty(1, 0, 2, 5, device="cuda")
     for op in ("gwc_volume", "gwc_subtract_volume"):
-        volume = getattr(torch.ops.dcvsm_ext, op)(left, left, 3, 1)
-        assert volume.shape == (1, 1, 3, 2, 5) and (volume == 0).all()
+        with pytest.raises(ValueError, match="at least one channel"):
+            getattr(torch.ops.dcvsm_ext, op)(left, left, 3, 1)
 
 
 def test_inputs_on_two_devices_raise():

@@ -108,8 +108,9 @@ def concat_volume(left: torch.Tensor, right: torch.Tensor, max_disp: int) -> tor
 
 
 def topk_regression(cost: torch.Tensor, k: int = 2) -> torch.Tensor:
-    """As `dcvsm_ext.reference.topk_regression`, through `TopK` instead of a full sort (ONNX's TopK
-    takes the lower index first among equal values). cost: Tensor[B, D, H, W] -> Tensor[B, 1, H, W]"""
+    """As `dcvsm_ext.reference.topk_regression`, through `TopK` instead of a full sort: ONNX's TopK
+    takes the lower index first among equal values, as the reference does (run in PyTorch itself,
+    torch.topk's order among equal costs is unspecified). cost: Tensor[B, D, H, W] -> Tensor[B, 1, H, W]"""
     _checks.check_topk(cost, k)
     values, indices = torch.topk(cost, k, dim=1)
     return torch.sum(indices.to(cost.dtype) * F.softmax(values, 1), dim=1, keepdim=True)
