@@ -4,7 +4,8 @@
 #   cmake -S . -B build/cmake -DCMAKE_PREFIX_PATH="$(python -c 'import torch; print(torch.utils.cmake_prefix_path)')"
 #   cmake --build build/cmake -j2
 #
-# DCVSM_CUDA=ON adds the CUDA kernels (needs a CUDA build of torch and a toolkit).
+# DCVSM_CUDA=ON adds the CUDA kernels (needs a CUDA build of torch and a toolkit), for
+# CMAKE_CUDA_ARCHITECTURES (default: sm_90, H100/H200, plus PTX).
 cmake_minimum_required(VERSION 3.18)
 project(dcvsm_ext LANGUAGES CXX)
 
@@ -14,11 +15,16 @@ if(NOT CMAKE_BUILD_TYPE)
 endif()
 
 if(DCVSM_CUDA)
+  if(NOT DEFINED CMAKE_CUDA_ARCHITECTURES)
+    set(CMAKE_CUDA_ARCHITECTURES "90-real;90-virtual")
+  endif()
   enable_language(CUDA)
-  set(CMAKE_CUDA_ARCHITECTURES "90-real;90-virtual")  # sm_90 (H100/H200) plus PTX
 endif()
 
 find_package(Torch REQUIRED)
+if(DCVSM_CUDA AND NOT TARGET torch_cuda)
+  message(FATAL_ERROR "DCVSM_CUDA=ON, but the torch found (${Torch_DIR}) was built without CUDA")
+endif()
 # Only Python.h is needed (for the module's init function); ask the interpreter where it is, which
 # also works for Pythons that FindPython's Development component does not recognise.
 find_package(Python3 REQUIRED COMPONENTS Interpreter)
@@ -42,7 +48,7 @@ if(NOT TORCH_CXX_STANDARD)
   set(TORCH_CXX_STANDARD 17)
 endif()
 set_target_properties(dcvsm_ext_C PROPERTIES CXX_STANDARD ${TORCH_CXX_STANDARD} CXX_STANDARD_REQUIRED ON
-  CUDA_STANDARD ${TORCH_CXX_STANDARD} CUDA_STANDARD_REQUIRED ON)
+  CXX_EXTENSIONS OFF CUDA_STANDARD ${TORCH_CXX_STANDARD} CUDA_STANDARD_REQUIRED ON CUDA_EXTENSIONS OFF)
 # No FMA contraction: the volumes round like the reference loop, bit for bit (csrc/cpu/shifted_volume.h).
 target_compile_options(dcvsm_ext_C PRIVATE $<$<COMPILE_LANGUAGE:CXX>:-O3 -ffp-contract=off>
   $<$<COMPILE_LANGUAGE:CUDA>:-O3 --expt-relaxed-constexpr -D__CUDA_NO_HALF_OPERATORS__ -D__CUDA_NO_HALF_CONVERSIONS__

@@ -2,7 +2,7 @@
 
 CUDA kernels are built when the installed torch has CUDA (torch.version.cuda) and a CUDA toolkit is
 found; DCVSM_CUDA=1 forces them (the build fails without a toolkit), DCVSM_CUDA=0 forbids them.
-The decision is printed. Install with `pip install --no-build-isolation .` so that pip builds against
+The decision is printed. TORCH_CUDA_ARCH_LIST chooses the GPU architectures (torch's rule). Install with `pip install --no-build-isolation .` so that pip builds against
 the torch already installed instead of fetching another into a build environment.
 """
 
@@ -10,8 +10,19 @@ import glob
 import os
 
 from setuptools import find_packages, setup
-from torch.utils.cpp_extension import CUDA_HOME, BuildExtension, CppExtension, CUDAExtension
-import torch
+
+try:
+    import torch
+    from torch.utils.cpp_extension import CUDA_HOME, BuildExtension, CppExtension, CUDAExtension
+except ImportError as error:
+    raise SystemExit(f"dcvsm_ext is built against an installed torch, and importing it failed ({error}): "
+                     "install torch first (README.md, Quick start), then `pip install --no-build-isolation .`")
+
+# The oldest torch this was built and tested with (the GPU machines run 2.11, the CPU ones 2.13).
+MIN_TORCH = (2, 11)
+TORCH = torch.__version__.split("+")[0]  # the binary is tied to this torch: installs require it
+if tuple(int(part) for part in TORCH.split(".")[:2]) < MIN_TORCH:
+    raise SystemExit(f"dcvsm_ext needs torch >= {'.'.join(map(str, MIN_TORCH))}, found {torch.__version__}")
 
 
 def build_cuda() -> bool:
@@ -33,11 +44,13 @@ def extension():
     # at::parallel_for is OpenMP in torch's CPU builds: without -fopenmp the extension's loops run serially.
     # No FMA contraction: the volumes round like the reference loop, bit for bit (csrc/cpu/shifted_volume.h).
     # No -std: cpp_extension adds the C++ standard torch's own headers are written in (C++20 for torch 2.13).
-    cxx = ["-O3", "-fopenmp", "-ffp-contract=off"]
+    # -g0: Python's CFLAGS carry -g, which made the library 40 times larger (24 MB of debug info).
+    cxx = ["-O3", "-g0", "-fopenmp", "-ffp-contract=off"]
     if not cuda:
         return CppExtension("dcvsm_ext._C", sources, extra_compile_args={"cxx": cxx}, extra_link_args=["-fopenmp"])
-    nvcc = ["-O3", "-gencode=arch=compute_90,code=sm_90",
-            "-gencode=arch=compute_90,code=compute_90"]
+    # No -gencode: torch's TORCH_CUDA_ARCH_LIST (e.g. "8.0;9.0+PTX") chooses the GPUs, else those
+    # visible at build time, else every architecture the installed torch was built for.
+    nvcc = ["-O3"]
     return CUDAExtension("dcvsm_ext._C", sources + sorted(glob.glob("csrc/cuda/*.cu")),
                          extra_compile_args={"cxx": cxx, "nvcc": nvcc}, extra_link_args=["-fopenmp"])
 
@@ -53,7 +66,7 @@ setup(
     entry_points={"console_scripts": ["dcvsm = dcvsmnet.cli:main"]},
     cmdclass={"build_ext": BuildExtension},
     python_requires=">=3.10",  # torch 2.13 needs 3.10
-    install_requires=["torch>=2.4", "numpy", "opencv-python-headless", "tqdm"],
+    install_requires=[f"torch=={TORCH}", "numpy", "opencv-python-headless", "tqdm"],
     extras_require={
         "test": ["pytest", "pytest-benchmark", "hypothesis", "scikit-image", "onnx>=1.23", "onnxscript>=0.7",
                  "onnxruntime>=1.32"],

@@ -6,15 +6,31 @@
 Every op has a pure-PyTorch twin of the same name in `dcvsm_ext.reference` that defines its numbers.
 """
 
+import glob
+import os
+
 import torch
+
+
+def _missing_library_hint() -> str:
+    here = os.path.dirname(os.path.abspath(__file__))
+    in_place = "`python setup.py build_ext --inplace`"
+    source = os.path.isfile(os.path.join(here, os.pardir, "setup.py"))
+    if glob.glob(os.path.join(here, "_C*")):
+        rebuild = in_place if source else "`pip install --no-build-isolation .` from the source folder"
+        return f"{here}'s copy does not load with this torch: rebuild it with {rebuild}"
+    if source:
+        # numpy's rule too: the clone's root on sys.path (the current folder for `python -m` and
+        # `python -c`) puts this source folder before the installed package.
+        return (f"Python found the source folder {here} before the installed package: run from another "
+                f"folder, or build the library in place with {in_place}")
+    return "it is missing: reinstall with `pip install --no-build-isolation .` from the source folder"
+
 
 try:
     from . import _C  # noqa: F401  (loading the library registers the ops with torch)
 except ImportError as error:  # pragma: no cover - only without a built extension
-    raise ImportError(
-        "dcvsm_ext's compiled library is missing or does not match this torch: reinstall with "
-        "`pip install --no-build-isolation .` from the source folder"
-    ) from error
+    raise ImportError(f"dcvsm_ext's compiled library: {_missing_library_hint()}") from error
 
 from . import _registrations  # noqa: F401,E402  (fake kernels and autograd)
 from . import reference  # noqa: E402
