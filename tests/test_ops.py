@@ -9,7 +9,7 @@ from hypothesis import given, settings, strategies as st
 
 import dcvsm_ext
 from dcvsm_ext import reference
-from dcvsm_ext.testing import OPS, make_inputs
+from dcvsm_ext.testing import KITTI_SHAPES, OPS, make_inputs
 
 from conftest import devices
 
@@ -294,6 +294,54 @@ def test_raw_ops_refuse_a_meta_tensor_beside_a_real_one(call):
     cpu = torch.rand(1, 4, 3, 5)
     with pytest.raises(RuntimeError, match="all tensors must be on one device, got cpu, meta"):
         call(cpu, cpu.to("meta"))
+
+
+def raw_calls(op, args):
+    """(forward, backward) calling the raw ops: forward() -> outputs; backward(outputs, grad) -> the
+    gradients, grad being the upstream gradient of the (first) output."""
+    ops = torch.ops.dcvsm_ext
+    fwd = getattr(ops, op)
+    if op == "topk_regression":
+        cost, k = args
+        return lambda: fwd(cost, k), lambda out, g: ops.topk_regression_backward(g, out[1], out[2], cost.shape[1])
+    if op == "context_upsample":
+        return lambda: fwd(*args), lambda out, g: ops.context_upsample_backward(g, *args)
+    if op == "concat_volume":
+        return lambda: fwd(*args), lambda out, g: ops.concat_volume_backward(g)
+    return lambda: fwd(*args), lambda out, g: getattr(ops, f"{op}_backward")(g, *args)
+
+
+def as_tuple(x):
+    return tuple(x) if isinstance(x, (tuple, list)) else (x,)
+
+
+@pytest.fixture
+def unwritten_memory_is_poisoned():
+    """torch's deterministic mode fills every new tensor (the kernels' at::empty too) with NaN, or
+    the integer dtype's largest value: an output element a kernel does not write shows up."""
+    before = torch.are_deterministic_algorithms_enabled(), torch.utils.deterministic.fill_uninitialized_memory
+    torch.use_deterministic_algorithms(True)
+    torch.utils.deterministic.fill_uninitialized_memory = True
+    try:
+        assert torch.empty(3).isnan().all()
+        yield
+    finally:
+        torch.use_deterministic_algorithms(before[0])
+        torch.utils.deterministic.fill_uninitialized_memory = before[1]
+
+
+@pytest.mark.parametrize("op", OPS)
+def test_every_output_element_is_written_on_the_cpu(op, unwritten_memory_is_poisoned):
+    """At the KITTI working size (volumes of 115 MB: large blocks come from the OS zeroed, so a missed
+    x < d zero would pass the parity tests)."""
+    args, _ = make_inputs(op, KITTI_SHAPES[op], torch.float32, "cpu", seed=18)
+    forward, backward = raw_calls(op, args)
+    out = forward()
+    for t in as_tuple(out):
+        poison = t.isnan() if t.is_floating_point() else t == torch.iinfo(t.dtype).max
+        assert not poison.any(), f"{op}: unwritten forward output"
+    for t in as_tuple(backward(out, torch.randn_like(as_tuple(out)[0]))):
+        assert not t.isnan().any(), f"{op}: unwritten gradient"
 
 
 def test_empty_batch():

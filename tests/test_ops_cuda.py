@@ -16,7 +16,7 @@ import dcvsm_ext
 from dcvsm_ext import reference
 from dcvsm_ext.testing import KITTI_SHAPES, OPS, make_inputs
 
-from test_ops import TOLERANCE, assert_matches, forward_and_grads, upcast
+from test_ops import TOLERANCE, as_tuple, assert_matches, forward_and_grads, raw_calls, upcast
 
 CUDA_OK = torch.cuda.is_available() and dcvsm_ext.has_cuda()
 pytestmark = [pytest.mark.cuda, pytest.mark.skipif(not CUDA_OK, reason="needs a CUDA build and GPU")]
@@ -127,25 +127,6 @@ def test_kitti_size_matches_cpu_kernel(op):
     assert_matches(out.cpu(), cpu_out, 1e-5, f"{op} forward")
     for i, g, c in zip(differentiable, grads, cpu_grads):
         assert_matches(g.cpu(), c, 1e-5, f"{op} grad of argument {i}")
-
-
-def raw_calls(op, args):
-    """(forward, backward) calling the raw ops: forward() -> outputs; backward(outputs, grad) -> the
-    gradients, grad being the upstream gradient of the (first) output."""
-    ops = torch.ops.dcvsm_ext
-    fwd = getattr(ops, op)
-    if op == "topk_regression":
-        cost, k = args
-        return lambda: fwd(cost, k), lambda out, g: ops.topk_regression_backward(g, out[1], out[2], cost.shape[1])
-    if op == "context_upsample":
-        return lambda: fwd(*args), lambda out, g: ops.context_upsample_backward(g, *args)
-    if op == "concat_volume":
-        return lambda: fwd(*args), lambda out, g: ops.concat_volume_backward(g)
-    return lambda: fwd(*args), lambda out, g: getattr(ops, f"{op}_backward")(g, *args)
-
-
-def as_tuple(x):
-    return tuple(x) if isinstance(x, (tuple, list)) else (x,)
 
 
 def poisoned(thunk):
