@@ -104,6 +104,21 @@ def test_topk_prefers_smaller_disparity_at_ties(k):
 
 
 @pytest.mark.parametrize("dtype", [torch.float16, torch.bfloat16], ids=["f16", "bf16"])
+@pytest.mark.parametrize("op", [op for op in OPS if op != "norm_correlation_volume"])
+def test_half_precision_forward_is_summed_in_float32_and_rounded_once(op, dtype):
+    """Element by element, within one rounding of the exact result on the same 16-bit inputs (plus
+    float32's own summation error): a kernel summing in 16 bits is several roundings off and fails
+    here, while the relative-to-the-maximum bound below lets it pass. (norm_correlation_volume
+    stores its normalised features in the input dtype first, as the reference does in that dtype.)"""
+    args, _ = make_inputs(op, KITTI_SHAPES[op], dtype, "cuda", seed=16)
+    out = getattr(dcvsm_ext, op)(*args).double()
+    exact = getattr(reference, op)(*upcast(args))
+    bound = torch.finfo(dtype).eps * exact.abs() + 1e-5 * max(1.0, exact.abs().max().item())
+    excess = (out - exact).abs() - bound
+    assert (excess <= 0).all(), f"{op}: {int((excess > 0).sum())} elements beyond one rounding, worst {excess.max():.3g}"
+
+
+@pytest.mark.parametrize("dtype", [torch.float16, torch.bfloat16], ids=["f16", "bf16"])
 @pytest.mark.parametrize("op", OPS)
 def test_half_precision_against_reference(op, dtype):
     for shape in (SHAPES[op][0], KITTI_SHAPES[op]):
