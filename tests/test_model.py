@@ -179,7 +179,7 @@ def test_every_variant_builds_and_runs(name):
     assert disp.shape == full.shape == (2, 32, 64) and quarter.shape == (2, 8, 16)
     for t in (disp, full, quarter):
         assert torch.isfinite(t).all()
-        assert t.min() >= 0 and t.max() <= config.max_disp  # convex combinations of 0..D-1, times 4
+        assert t.min() >= 0 and t.max() <= config.max_disp - 4 + 1e-4  # convex combinations of 0..D/4-1, times 4
 
 
 def test_variants_differ_in_the_documented_way():
