@@ -4,8 +4,9 @@
 #   cmake -S . -B build/cmake -DCMAKE_PREFIX_PATH="$(python -c 'import torch; print(torch.utils.cmake_prefix_path)')"
 #   cmake --build build/cmake -j2
 #
-# DCVSM_CUDA=ON adds the CUDA kernels (needs a CUDA build of torch and a toolkit), for
-# CMAKE_CUDA_ARCHITECTURES (default: sm_90, H100/H200, plus PTX).
+# DCVSM_CUDA=ON adds the CUDA kernels (needs a CUDA build of torch and a toolkit). Their GPU
+# architectures are torch's choice, as for setup.py: TORCH_CUDA_ARCH_LIST (e.g. "9.0+PTX"), else the
+# visible GPUs' (torch's CMake config ignores CMAKE_CUDA_ARCHITECTURES, with a warning).
 cmake_minimum_required(VERSION 3.18)
 project(dcvsm_ext LANGUAGES CXX)
 
@@ -15,9 +16,6 @@ if(NOT CMAKE_BUILD_TYPE)
 endif()
 
 if(DCVSM_CUDA)
-  if(NOT DEFINED CMAKE_CUDA_ARCHITECTURES)
-    set(CMAKE_CUDA_ARCHITECTURES "90-real;90-virtual")
-  endif()
   enable_language(CUDA)
 endif()
 

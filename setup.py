@@ -2,8 +2,10 @@
 
 CUDA kernels are built when the installed torch has CUDA (torch.version.cuda) and a CUDA toolkit is
 found; DCVSM_CUDA=1 forces them (the build fails without a toolkit), DCVSM_CUDA=0 forbids them.
-The decision is printed. TORCH_CUDA_ARCH_LIST chooses the GPU architectures (torch's rule). Install with `pip install --no-build-isolation .` so that pip builds against
-the torch already installed instead of fetching another into a build environment.
+The decision is printed. TORCH_CUDA_ARCH_LIST chooses the GPU architectures (torch's rule), else the
+GPUs visible during the build, else sm_90 with PTX. Install with `pip install --no-build-isolation .`
+so that pip builds against the torch already installed instead of fetching another into a build
+environment.
 """
 
 import glob
@@ -49,7 +51,10 @@ def extension():
     if not cuda:
         return CppExtension("dcvsm_ext._C", sources, extra_compile_args={"cxx": cxx}, extra_link_args=["-fopenmp"])
     # No -gencode: torch's TORCH_CUDA_ARCH_LIST (e.g. "8.0;9.0+PTX") chooses the GPUs, else those
-    # visible at build time, else every architecture the installed torch was built for.
+    # visible at build time; with none visible torch's choice fails (an empty list), so sm_90 + PTX.
+    if not os.environ.get("TORCH_CUDA_ARCH_LIST") and torch.cuda.device_count() == 0:
+        os.environ["TORCH_CUDA_ARCH_LIST"] = "9.0+PTX"
+        print("dcvsm_ext: no GPU visible and no TORCH_CUDA_ARCH_LIST: CUDA kernels for sm_90 (+PTX)")
     nvcc = ["-O3"]
     return CUDAExtension("dcvsm_ext._C", sources + sorted(glob.glob("csrc/cuda/*.cu")),
                          extra_compile_args={"cxx": cxx, "nvcc": nvcc}, extra_link_args=["-fopenmp"])

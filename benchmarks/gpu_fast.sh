@@ -26,7 +26,7 @@ mkdir -p "$R"
 # DCVSM_CUDA_WINOGRAD=1: the fast float32 path runs its 3x3 convolutions by Winograd while TF32 is off
 # (dcvsmnet.fast._cuda_winograd_enabled), so that the profile and the ablation measure it;
 # benchmarks/bench_fast.py sets the switch per case (fast-fp32 without it, fast-fp32-winograd with it).
-export PYTHONUNBUFFERED=1 MAX_JOBS=${MAX_JOBS:-$(nproc)} DCVSM_CUDA=1 TORCH_CUDA_ARCH_LIST=${TORCH_CUDA_ARCH_LIST:-9.0} DCVSM_CUDA_WINOGRAD=${DCVSM_CUDA_WINOGRAD:-1}
+export PYTHONUNBUFFERED=1 MAX_JOBS=${MAX_JOBS:-$(nproc)} DCVSM_CUDA=1 DCVSM_CUDA_WINOGRAD=${DCVSM_CUDA_WINOGRAD:-1}
 export PYTHONPATH=$PWD:$PWD/python${PYTHONPATH:+:$PYTHONPATH}
 status=0
 

@@ -35,7 +35,7 @@ MINUTES=${MINUTES:-6}
 PLANNED_MINUTES=${PLANNED_MINUTES:-15}
 RUN=runs/pretrain
 mkdir -p "$OUT" "$RUN"
-export PYTHONUNBUFFERED=1 MAX_JOBS=${MAX_JOBS:-$(nproc)} DCVSM_CUDA=1 TORCH_CUDA_ARCH_LIST=${TORCH_CUDA_ARCH_LIST:-9.0}
+export PYTHONUNBUFFERED=1 MAX_JOBS=${MAX_JOBS:-$(nproc)} DCVSM_CUDA=1
 export PYTHONPATH=$PWD:$PWD/python${PYTHONPATH:+:$PYTHONPATH}
 
 nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader | tee "$OUT/env.txt"

@@ -76,13 +76,14 @@ def write_png(path: pathlib.Path, array: np.ndarray) -> pathlib.Path:
 RIGHT_OFFSET = 100  # sample k's left image is gray k + 1, its right image k + 101
 
 
-def view(k: int, right: bool, gray=False) -> np.ndarray:
+def uniform_view(k: int, right: bool, gray=False) -> np.ndarray:
+    """Sample k's left or right image, one value throughout (gray: one channel)."""
     return np.full((H, W) if gray else (H, W, 3), k + 1 + RIGHT_OFFSET * right, np.uint8)
 
 
 def pair(folder_left: pathlib.Path, folder_right: pathlib.Path, name: str, k: int, gray=False):
-    write_png(folder_left / name, view(k, False, gray))
-    write_png(folder_right / name, view(k, True, gray))
+    write_png(folder_left / name, uniform_view(k, False, gray))
+    write_png(folder_right / name, uniform_view(k, True, gray))
 
 
 def kitti16(gt: np.ndarray) -> np.ndarray:
@@ -122,8 +123,8 @@ def write_middlebury(root: pathlib.Path, count: int = 2, resolution: str = "H") 
     designs = [design(k) for k in range(count)]
     for k, d in enumerate(designs):
         scene = root / f"training{resolution}" / MIDDLEBURY_SCENES[k]
-        write_png(scene / "im0.png", view(k, False))
-        write_png(scene / "im1.png", view(k, True))
+        write_png(scene / "im0.png", uniform_view(k, False))
+        write_png(scene / "im1.png", uniform_view(k, True))
         io.write_pfm(scene / "disp0GT.pfm", np.where(d.gt > 0, d.gt, np.inf))
         write_png(scene / "mask0nocc.png", middlebury_mask(d))
         (scene / "calib.txt").write_text(f"cam0=[1 0 48; 0 1 32; 0 0 1]\ncam1=[1 0 48; 0 1 32; 0 0 1]\n"
@@ -141,8 +142,8 @@ def write_eth3d(root: pathlib.Path, count: int = 2) -> list[Design]:
     designs = [design(k) for k in range(count)]
     for k, d in enumerate(designs):
         scene = root / "two_view_training" / ETH3D_SCENES[k]
-        write_png(scene / "im0.png", view(k, False, gray=True))
-        write_png(scene / "im1.png", view(k, True, gray=True))
+        write_png(scene / "im0.png", uniform_view(k, False, gray=True))
+        write_png(scene / "im1.png", uniform_view(k, True, gray=True))
         gt_home = root / "two_view_training_gt" / ETH3D_SCENES[k] if k == 0 else scene
         gt_home.mkdir(parents=True, exist_ok=True)
         io.write_pfm(gt_home / "disp0GT.pfm", np.where(d.gt > 0, d.gt, np.inf))

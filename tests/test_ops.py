@@ -319,15 +319,16 @@ def as_tuple(x):
 def unwritten_memory_is_poisoned():
     """torch's deterministic mode fills every new tensor (the kernels' at::empty too) with NaN, or
     the integer dtype's largest value: an output element a kernel does not write shows up."""
-    before = torch.are_deterministic_algorithms_enabled(), torch.utils.deterministic.fill_uninitialized_memory
+    before = (torch.are_deterministic_algorithms_enabled(), torch.is_deterministic_algorithms_warn_only_enabled(),
+              torch.utils.deterministic.fill_uninitialized_memory)
     torch.use_deterministic_algorithms(True)
     torch.utils.deterministic.fill_uninitialized_memory = True
     try:
         assert torch.empty(3).isnan().all()
         yield
     finally:
-        torch.use_deterministic_algorithms(before[0])
-        torch.utils.deterministic.fill_uninitialized_memory = before[1]
+        torch.use_deterministic_algorithms(before[0], warn_only=before[1])
+        torch.utils.deterministic.fill_uninitialized_memory = before[2]
 
 
 @pytest.mark.parametrize("op", OPS)
@@ -352,8 +353,9 @@ def test_empty_batch():
 
 def test_every_raw_op_has_a_cpu_kernel_and_a_cuda_one_exactly_when_has_cuda():
     """has_cuda() looks at one op: every other one must agree, and a CPU-only torch has none."""
-    names = [n for n in torch._C._dispatch_get_all_op_names() if n.startswith("dcvsm_ext::")]
-    assert len(names) == 14, names
+    names = sorted(n for n in torch._C._dispatch_get_all_op_names() if n.startswith("dcvsm_ext::"))
+    ops = [*OPS, *(f"{op}_backward" for op in OPS), "conv_epilogue", "conv3x3_winograd"]
+    assert names == sorted(f"dcvsm_ext::{op}" for op in ops)
     for name in names:
         assert torch._C._dispatch_has_kernel_for_dispatch_key(name, "CPU"), name
         assert torch._C._dispatch_has_kernel_for_dispatch_key(name, "CUDA") == dcvsm_ext.has_cuda(), name

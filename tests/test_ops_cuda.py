@@ -115,7 +115,8 @@ def test_half_precision_forward_is_summed_in_float32_and_rounded_once(op, dtype)
     exact = getattr(reference, op)(*upcast(args))
     bound = torch.finfo(dtype).eps * exact.abs() + 1e-5 * max(1.0, exact.abs().max().item())
     excess = (out - exact).abs() - bound
-    assert (excess <= 0).all(), f"{op}: {int((excess > 0).sum())} elements beyond one rounding, worst {excess.max():.3g}"
+    beyond = int((excess > 0).sum())
+    assert beyond == 0, f"{op}: {beyond} elements beyond one rounding, worst {excess.max():.3g}"
 
 
 @pytest.mark.parametrize("dtype", [torch.float16, torch.bfloat16], ids=["f16", "bf16"])
