@@ -15,16 +15,16 @@ import torch
 def _missing_library_hint() -> str:
     here = os.path.dirname(os.path.abspath(__file__))
     in_place = "`python setup.py build_ext --inplace`"
+    reinstall = "`pip install --no-build-isolation .` from the source folder"
     source = os.path.isfile(os.path.join(here, os.pardir, "setup.py"))
     if any(os.path.isfile(os.path.join(here, "_C" + s)) for s in importlib.machinery.EXTENSION_SUFFIXES):
-        rebuild = in_place if source else "`pip install --no-build-isolation .` from the source folder"
-        return f"{here}'s copy does not load with this torch: rebuild it with {rebuild}"
+        return f"{here}'s copy does not load with this torch: rebuild it with {in_place if source else reinstall}"
     if source:
         # numpy's rule too: the clone's root on sys.path (the current folder for `python -m` and
         # `python -c`) puts this source folder before an installed package.
         return (f"{here} is a source folder without it, which Python imports before an installed copy "
                 f"when it is the current folder: run from another folder, or build it in place with {in_place}")
-    return "it is missing: reinstall with `pip install --no-build-isolation .` from the source folder"
+    return f"it is missing: reinstall with {reinstall}"
 
 
 try:
