@@ -9,7 +9,7 @@ Every op has a pure-PyTorch twin of the same name in `dcvsm_ext.reference` that 
 import importlib.machinery
 import os
 
-import torch
+import torch  # noqa: F401  (loads libtorch, which _C links against)
 
 
 def _missing_library_hint() -> str:
@@ -35,6 +35,7 @@ except ImportError as error:  # pragma: no cover - only without a built extensio
 from . import _registrations  # noqa: F401,E402  (fake kernels and autograd)
 from . import reference  # noqa: E402
 from .ops import (  # noqa: E402
+    CUDA_BUILT,
     concat_volume,
     context_upsample,
     conv3x3_winograd,
@@ -48,7 +49,7 @@ from .ops import (  # noqa: E402
 
 def has_cuda() -> bool:
     """True when the CUDA kernels were compiled into this build."""
-    return torch._C._dispatch_has_kernel_for_dispatch_key("dcvsm_ext::gwc_volume", "CUDA")
+    return CUDA_BUILT
 
 
 __all__ = [

@@ -15,6 +15,21 @@ from . import _checks
 
 _ops = torch.ops.dcvsm_ext
 
+# Whether this build has CUDA kernels (a build against a CPU torch has none). A constant, read once the
+# library is loaded, so that torch.compile traces the check below without a graph break.
+CUDA_BUILT = torch._C._dispatch_has_kernel_for_dispatch_key("dcvsm_ext::gwc_volume", "CUDA")
+
+
+def _check_kernels(t: torch.Tensor) -> None:
+    """A CUDA tensor and a CPU-only build: say so, rather than the dispatcher's "Could not run ...
+    with arguments from the 'CUDA' backend" and its list of backends."""
+    if t.is_cuda and not CUDA_BUILT:
+        raise RuntimeError(
+            "dcvsm_ext was built without CUDA kernels (against a CPU torch), so its ops take CPU tensors "
+            "only: rebuild it against a CUDA torch (see the README), or use the reference ops "
+            "(dcvsm_ext.reference; for the network, ops=\"reference\")"
+        )
+
 
 def gwc_volume(left: torch.Tensor, right: torch.Tensor, max_disp: int, num_groups: int) -> torch.Tensor:
     """Group-wise correlation volume (mean over each group's channels of left * shifted right).
@@ -25,6 +40,7 @@ def gwc_volume(left: torch.Tensor, right: torch.Tensor, max_disp: int, num_group
     values are the same, bit for bit.
     """
     _checks.check_feature_pair(left, right, max_disp)
+    _check_kernels(left)
     _checks.check_groups(left.shape[1], num_groups)
     return _ops.gwc_volume(left, right, max_disp, num_groups)
 
@@ -37,6 +53,7 @@ def gwc_subtract_volume(left: torch.Tensor, right: torch.Tensor, max_disp: int, 
     inputs on the CPU give a channels_last_3d volume with the same values.
     """
     _checks.check_feature_pair(left, right, max_disp)
+    _check_kernels(left)
     _checks.check_groups(left.shape[1], num_groups)
     return _ops.gwc_subtract_volume(left, right, max_disp, num_groups)
 
@@ -48,6 +65,7 @@ def norm_correlation_volume(left: torch.Tensor, right: torch.Tensor, max_disp: i
     left, right: Tensor[B, C, H, W]; max_disp: D >= 1 -> Tensor[B, 1, D, H, W], 0 where x < d.
     """
     _checks.check_feature_pair(left, right, max_disp)
+    _check_kernels(left)
     return _ops.norm_correlation_volume(left, right, max_disp)
 
 
@@ -57,6 +75,7 @@ def concat_volume(left: torch.Tensor, right: torch.Tensor, max_disp: int) -> tor
     left, right: Tensor[B, C, H, W]; max_disp: D >= 1 -> Tensor[B, 2C, D, H, W].
     """
     _checks.check_feature_pair(left, right, max_disp)
+    _check_kernels(left)
     return _ops.concat_volume(left, right, max_disp)
 
 
@@ -69,6 +88,7 @@ def topk_regression(cost: torch.Tensor, k: int = 2) -> torch.Tensor:
     needs torch ops: torch.topk, then softmax).
     """
     _checks.check_topk(cost, k)
+    _check_kernels(cost)
     return _ops.topk_regression(cost, k)[0]
 
 
@@ -79,6 +99,7 @@ def context_upsample(disparity: torch.Tensor, weights: torch.Tensor) -> torch.Te
     disparity: Tensor[B, 1, h, w], weights: Tensor[B, 9, 4h, 4w] -> Tensor[B, 4h, 4w].
     """
     _checks.check_upsample(disparity, weights)
+    _check_kernels(disparity)
     return _ops.context_upsample(disparity, weights)
 
 
@@ -93,6 +114,7 @@ def conv_epilogue(x: torch.Tensor, bias: torch.Tensor, residual: torch.Tensor | 
     CUDA: also float16 and bfloat16 (summed in float32, rounded once).
     """
     _checks.check_epilogue(x, bias, residual, negative_slope)
+    _check_kernels(x)
     return _ops.conv_epilogue(x, bias, residual, None if negative_slope is None else float(negative_slope))
 
 
@@ -113,5 +135,6 @@ def conv3x3_winograd(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor, 
     -> Tensor[B, K, H, W], channels-last (NHWC; an NHWC x is read without a copy).
     """
     _checks.check_conv3x3(x, weight, bias, residual, negative_slope, dilation)
+    _check_kernels(x)
     return _ops.conv3x3_winograd(x, weight, bias, residual, None if negative_slope is None else float(negative_slope),
                                  dilation)

@@ -263,6 +263,18 @@ def test_inputs_on_two_devices_raise():
         dcvsm_ext.gwc_volume(left, left.cpu(), 3, 2)
 
 
+def test_a_cpu_only_build_refuses_cuda_tensors_with_a_clear_message(monkeypatch):
+    """A CPU-only build on a GPU machine, simulated: every wrapper names the cause and the way out."""
+    monkeypatch.setattr(dcvsm_ext.ops, "CUDA_BUILT", False)
+    x = torch.randn(1, 4, 2, 5, device="cuda")
+    calls = {op: make_inputs(op, SHAPES[op][0], torch.float32, "cuda", seed=27)[0] for op in OPS}
+    calls["conv_epilogue"] = (x, torch.zeros(4, device="cuda"))
+    calls["conv3x3_winograd"] = (x, torch.zeros(4, 4, 3, 3, device="cuda"), torch.zeros(4, device="cuda"))
+    for op, args in calls.items():
+        with pytest.raises(RuntimeError, match=r"built without CUDA kernels .* ops=\"reference\""):
+            getattr(dcvsm_ext, op)(*args)
+
+
 @pytest.mark.skipif(torch.cuda.device_count() < 2, reason="needs two GPUs")
 def test_runs_on_a_second_gpu():
     args, differentiable = make_inputs("gwc_volume", SHAPES["gwc_volume"][2], torch.float32, "cuda:1", seed=26)
