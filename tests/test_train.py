@@ -15,8 +15,8 @@ import torch
 
 from dcvsmnet import io
 from dcvsmnet.losses import disparity_loss
-from dcvsmnet.train import (LOG_FILE, STATE_FILE, TrainConfig, Trainer, _one_ahead, color_jitter, occlusion_patch,
-                            scene_numbers, train)
+from dcvsmnet.train import (LOG_FILE, STATE_FILE, TrainConfig, Trainer, _one_ahead, color_jitter, default_workers,
+                            occlusion_patch, scene_numbers, train)
 
 from conftest import devices
 
@@ -220,6 +220,8 @@ def test_augmentation_keeps_range_and_views_differ():
     (dict(first_scene=True), "first_scene must be an int in"),
     (dict(dataset="sceneflow", roots=("a",), first_scene=8), "first_scene picks generated scenes"),
     (dict(holdout_every=1), "holdout_every must be 0 or an int >= 2"),
+    (dict(workers=-1), "workers must be None or an int >= 0"),
+    (dict(workers=2.5), "workers must be None or an int >= 0"),
     (dict(dataset="kitti", roots="/data/kitti"), "roots must be a tuple of folder paths"),
     (dict(dataset="sceneflow", roots=("a", "b")), "sceneflow takes one --root"),
 ])
@@ -227,6 +229,14 @@ def test_bad_configurations_are_refused(tmp_path, bad, message):
     arguments = {"dataset": "procedural", "output_dir": str(tmp_path), **bad}
     with pytest.raises(ValueError, match=message):
         TrainConfig(**arguments)
+
+
+@pytest.mark.parametrize("cpus, expected", [(1, 1), (2, 2), (16, 4)])
+def test_default_workers_are_four_or_the_cpus_this_process_may_use(monkeypatch, cpus, expected):
+    """More workers than CPUs only slow the loader (and torch warns on every run): a 2-CPU box gets 2."""
+    monkeypatch.setattr(os, "sched_getaffinity", lambda pid: set(range(cpus)), raising=False)
+    assert default_workers() == expected
+    assert TrainConfig(dataset="procedural", output_dir="x").workers is None
 
 
 def write_sceneflow(root, height=96, width=160):

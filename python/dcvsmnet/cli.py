@@ -575,7 +575,9 @@ def train_command(args) -> int:
         device=args.device, init=args.init, resume=args.resume)
     summary = train(config)
     if int(os.environ.get("RANK", "0")) == 0:
-        print(f"dcvsm train: {summary['step']} steps, epoch {summary['epoch']}; outputs in {args.output_dir}")
+        steps = summary["step"]
+        print(f"dcvsm train: {steps} step{'' if steps == 1 else 's'}, epoch {summary['epoch']}; "
+              f"outputs in {args.output_dir}")
     return 0
 
 
@@ -615,7 +617,8 @@ def add_train_parser(sub) -> None:
                    help="torch.compile the training step's network (its first step compiles, for minutes; "
                         "a resumed run may switch it on or off)")
     p.add_argument("--clip-grad", type=float, help="clip the gradient norm to this value (default: no clipping)")
-    p.add_argument("--workers", type=int, default=4, help="DataLoader workers (file datasets)")
+    p.add_argument("--workers", type=int, help="DataLoader workers (file datasets; default 4, or the CPUs "
+                                                "this process may use where fewer)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--first-scene", type=int, default=0,
                    help="procedural: index of the first training scene; to continue earlier runs on new "

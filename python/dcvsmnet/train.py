@@ -77,6 +77,13 @@ RUN_DEFINING = ("dataset", "roots", "cost_volumes", "max_disp", "lr", "milestone
                 "seed", "first_scene", "ops", "init")
 
 
+def default_workers() -> int:
+    """DataLoader workers: 4, or fewer where this process may use fewer CPUs (more than that only
+    makes torch warn and the loader slower)."""
+    cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    return min(4, cpus)
+
+
 @dataclass(frozen=True)
 class TrainConfig:
     """A training run. None means the dataset's default from `SCHEDULES`."""
@@ -105,7 +112,7 @@ class TrainConfig:
     channels_last: bool = False  # NHWC / NDHWC weights and activations (cuDNN's native layouts)
     compile: bool = False  # torch.compile the training forward and backward (not the validation)
     clip_grad: float | None = None  # max gradient norm; None: no clipping (the authors')
-    workers: int = 4
+    workers: int | None = None  # DataLoader workers (file datasets); None: `default_workers()`
     seed: int = 0
     # procedural: the index of the first training scene. A run that continues earlier ones (--init)
     # passes where the furthest of them stopped (its first_scene + steps x batch_size), so that it
@@ -138,8 +145,9 @@ class TrainConfig:
                 raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
         if self.clip_grad is not None and not self.clip_grad > 0:
             raise ValueError(f"clip_grad must be positive, got {self.clip_grad}")
-        if self.workers < 0:
-            raise ValueError(f"workers must be >= 0, got {self.workers}")
+        if self.workers is not None and (isinstance(self.workers, bool) or not isinstance(self.workers, int)
+                                         or self.workers < 0):
+            raise ValueError(f"workers must be None or an int >= 0, got {self.workers!r}")
         for name, bound in (("seed", MAX_SEED), ("first_scene", MAX_FIRST_SCENE)):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or not 0 <= value < bound:
@@ -418,7 +426,8 @@ class Trainer:
         indices = list(sampler)[self.position * self.batch:steps * self.batch]
         loader = torch.utils.data.DataLoader(self.train_set, batch_size=self.batch,
                                              sampler=[(self.epoch, i) for i in indices],
-                                             num_workers=c.workers, drop_last=True,
+                                             num_workers=default_workers() if c.workers is None else c.workers,
+                                             drop_last=True,
                                              pin_memory=p.device.type == "cuda")
         for batch in loader:
             yield {k: v.to(p.device, non_blocking=True) for k, v in batch.items()}
