@@ -193,6 +193,7 @@ def user_errors(tmp_path):
             (tmp_path / side / name / "left.png").rename(tmp_path / side / f"{name}.png")
     (tmp_path / "SL").mkdir()
     (tmp_path / "SL" / "a.png").symlink_to("/nonexistent/a.png")
+    (tmp_path / "unmounted").symlink_to("/nonexistent/disk")
     hard_link = tmp_path / "hard.png"
     hard_link.hardlink_to(good)
     out = str(tmp_path / "o.pfm")
@@ -201,7 +202,6 @@ def user_errors(tmp_path):
         (["infer", str(tmp_path / "corrupt.png"), str(right), "-o", out], "not a readable image"),
         (["infer", str(good), str(tmp_path / "small.png"), "-o", out], "is 96x64 but"),
         (["infer", str(tmp_path / "empty_a"), str(tmp_path / "empty_b"), "-o", str(tmp_path / "o")], "no pairs"),
-        (["infer", str(good), str(right), "-o", out, "--max-disp", "100"], "max_disp must be a positive multiple of 32"),
         (["infer", str(good), str(right), "-o", str(tmp_path / "o.tif")], "unknown output format"),
         (["infer", str(good), str(right), "-o", out, "--checkpoint", str(tmp_path / "broken.ckpt")],
          "fits none of the authors' variants"),
@@ -244,6 +244,13 @@ def user_errors(tmp_path):
          "a.png: a link to /nonexistent/a.png, which does not exist"),
         (["infer", str(good), str(right), "-o", out, "--cost-volumes", "norm_correlation,gwc"] + FAST,
          "the shipped weights are gwc,norm_correlation (upper, lower branch), in that order"),
+        (["demo", "-o", str(tmp_path / "demo.png"), "--cost-volumes", "gwc"] + FAST,
+         "--cost-volumes gwc: the shipped weights are gwc,norm_correlation; give --checkpoint with weights of "
+         "this variant"),
+        (["infer", str(good), str(right), "-o", str(tmp_path / "unmounted" / "d.pfm")] + FAST,
+         "unmounted is a link to /nonexistent/disk, which does not exist"),
+        (["infer", str(tmp_path / "L"), str(tmp_path / "R"), "-o", str(tmp_path / "unmounted")] + FAST,
+         "unmounted is a link to /nonexistent/disk, which does not exist"),
         (["infer", str(good), str(right), "-o", out, "--checkpoint", str(tmp_path / "nope.pt")],
          "--checkpoint " + str(tmp_path / "nope.pt") + ": no such file"),
         (["bench", "--height", "64", "--width", "256", "--max-disp", "4096"],
@@ -416,6 +423,26 @@ def test_unmatched_broken_links_are_left_out(tmp_path, capsys):
     code, _, err = run(["infer", str(tmp_path / "L"), str(tmp_path / "R"), "-o", str(tmp_path / "out")] + FAST,
                        capsys)
     assert code == 0 and "1 left image(s) without a namesake" in err, err
+
+
+@pytest.mark.parametrize("value", ["100", "0", "-32", "x"])
+def test_a_max_disp_that_is_no_multiple_of_32_names_the_option(value, capsys):
+    for command in (["bench"], ["train", "--dataset", "procedural", "--output-dir", "unused"]):
+        with pytest.raises(SystemExit) as stop:
+            main(command + ["--max-disp", value])
+        assert stop.value.code == 2
+        assert (f"argument --max-disp: expected a positive multiple of 32 such as 192, got '{value}'"
+                in capsys.readouterr().err)
+
+
+def test_hidden_files_in_input_folders_are_left_out(tmp_path, capsys):
+    for side in ("L", "R"):
+        left, _ = write_pair(tmp_path / side)
+        (tmp_path / side / "._left.png").write_bytes(b"AppleDouble")  # what macOS archives put beside a file
+    code, _, err = run(["infer", str(tmp_path / "L"), str(tmp_path / "R"), "-o", str(tmp_path / "out"),
+                        "--format", "npy"] + FAST, capsys)
+    assert code == 0, err
+    assert sorted(p.name for p in (tmp_path / "out").iterdir()) == ["left.npy", "right.npy"]
 
 
 def test_bench_and_export_may_name_the_swapped_pair(capsys):

@@ -96,6 +96,9 @@ def test_geometry_from_a_middlebury_calib(tmp_path):
     (tmp_path / "calib.txt").write_text(MOTORCYCLE_CALIB)
     geometry = StereoGeometry.from_calib(tmp_path / "calib.txt")
     assert geometry == StereoGeometry(3979.911, 193.001, 124.343)
+    # Saved by Windows Notepad: a UTF-8 byte order mark before "cam0" hid the key.
+    (tmp_path / "bom.txt").write_bytes(b"\xef\xbb\xbf" + MOTORCYCLE_CALIB.replace("\n", "\r\n").encode())
+    assert StereoGeometry.from_calib(tmp_path / "bom.txt") == geometry
     (tmp_path / "bad.txt").write_text("cam0=[1 0 0; 0 1 0; 0 0 1]\n")
     with pytest.raises(io.UnreadableFileError, match="baseline"):
         StereoGeometry.from_calib(tmp_path / "bad.txt")

@@ -343,6 +343,14 @@ def test_bench_user_errors(argv, message, capsys):
     assert code == 2 and len(lines) == 1 and lines[0].startswith(f"dcvsm: error: {message}"), err
 
 
+def test_a_scene_name_that_is_not_utf8_is_written_as_its_bytes(tmp_path):
+    # Such a name (os.fsdecode gives "\\udcff") failed in encode() after every image was scored.
+    paths = tmp_path / "a.csv", tmp_path / "a.json"
+    write_outputs(Evaluation({"images": ["scene\udcff"]}, [{"name": "scene\udcff", "EPE": 1.0}]), *paths)
+    assert paths[0].read_bytes() == b"name,EPE\nscene\xff,1\n"
+    assert json.loads(paths[1].read_text()) == {"images": ["scene\udcff"]}
+
+
 def test_a_summary_json_cannot_hold_replaces_neither_file(tmp_path):
     designs = write_kitti(tmp_path / "data", 2015)
     evaluate(stub_predictor(designs), "kitti2015", tmp_path / "data", output_dir=tmp_path / "out")

@@ -227,6 +227,55 @@ def test_writers_take_tensors_that_require_grad(tmp_path):
         assert np.array_equal(io.read_disparity(tmp_path / f"d{suffix}"), np.full((2, 3), 1.5, np.float32))
 
 
+def test_writers_take_tensors_of_dtypes_numpy_lacks(tmp_path):
+    import torch
+
+    disparity = torch.full((2, 3), 1.5, dtype=torch.bfloat16)
+    for suffix in (".pfm", ".png", ".npy"):
+        io.write_disparity(tmp_path / f"d{suffix}", disparity)
+        assert np.array_equal(io.read_disparity(tmp_path / f"d{suffix}"), np.full((2, 3), 1.5, np.float32))
+
+
+@pytest.mark.parametrize("suffix", [".pfm", ".png", ".npy"])
+def test_a_file_size_limit_names_the_output(tmp_path, suffix):
+    """A real write error, in a child process under a 4 KiB file-size limit: np.save straight to the file
+    said only "problem writing element 512 to file", with no errno and no file name."""
+    import subprocess
+    import sys
+
+    code = f"""
+import resource, signal, sys
+import numpy as np
+from dcvsmnet import io
+signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # the write fails with EFBIG instead of killing the process
+resource.setrlimit(resource.RLIMIT_FSIZE, (4096, 4096))
+try:
+    io.write_disparity(sys.argv[1], np.random.default_rng(0).uniform(1, 200, (100, 100)))
+except OSError as error:
+    print(error)
+"""
+    out = tmp_path / "sub" / f"d{suffix}"
+    result = subprocess.run([sys.executable, "-c", code, str(out)], capture_output=True, text=True, timeout=120)
+    assert result.returncode == 0, result.stderr
+    assert result.stdout.strip() == f"[Errno 27] File too large: '{out}'", result.stdout
+    assert list(tmp_path.iterdir()) == []  # no partial file, no temporary, no folder made
+
+
+def test_a_broken_link_on_the_way_to_an_output_is_named_before_writing(tmp_path):
+    # An output folder linked to a disk that is not mounted: mkdir failed with "File exists".
+    (tmp_path / "results").symlink_to(tmp_path / "unmounted")
+    with pytest.raises(FileNotFoundError, match=r"results/sub/d\.pfm: .*results is a link to .*unmounted, which "
+                                                r"does not exist"):
+        io.write_disparity(tmp_path / "results" / "sub" / "d.pfm", np.ones((2, 2)))
+    assert [p.name for p in tmp_path.iterdir()] == ["results"]
+
+
+def test_a_pipe_in_place_of_an_image_is_named(tmp_path):
+    os.mkfifo(tmp_path / "p.png")  # read_bytes would wait for a writer forever
+    with pytest.raises(io.UnreadableFileError, match=r"p\.png: not a regular file"):
+        io.read_image(tmp_path / "p.png")
+
+
 def test_a_write_error_names_the_output(tmp_path, monkeypatch):
     import errno
 

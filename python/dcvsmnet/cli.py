@@ -25,7 +25,7 @@ import torch
 from . import io
 from .backend import get_ops
 from .checkpoint import load_checkpoint
-from .config import DCVSMNetConfig, check_max_disp_fits
+from .config import DISPARITY_STRIDE, DCVSMNetConfig, check_max_disp_fits
 from .datasets import DATASETS, SPLITS, check_calib_size, list_samples, read_calib
 from .depth import StereoGeometry, disparity_to_depth
 from .evaluate import evaluate, get_protocol, output_paths, require_ground_truth
@@ -87,11 +87,13 @@ def load_model(args) -> DCVSMNet:
     args.weights = args.checkpoint or "the shipped weights (trained on procedural scenes only)"
     shipped = DCVSMNetConfig().cost_volumes
     if (getattr(args, "wants_disparities", False) and has_pretrained() and not args.checkpoint
-            and config.cost_volumes != shipped and set(config.cost_volumes) == set(shipped)):
-        # The order matters (upper, lower branch): the swapped pair is another network, with no weights.
-        # Timing or exporting it (bench, export) is fine; its disparities are not.
+            and config.cost_volumes != shipped):
+        # A variant without weights gives random disparities: timing or exporting it (bench, export) is
+        # fine, writing or scoring its disparities is not. The order matters (upper, lower branch): the
+        # swapped pair is another network.
+        order = " (upper, lower branch), in that order" if set(config.cost_volumes) == set(shipped) else ""
         raise UsageError(f"--cost-volumes {','.join(config.cost_volumes)}: the shipped weights are "
-                         f"{','.join(shipped)} (upper, lower branch), in that order")
+                         f"{','.join(shipped)}{order}; give --checkpoint with weights of this variant")
     if args.checkpoint and not pathlib.Path(args.checkpoint).exists():
         raise UsageError(f"--checkpoint {args.checkpoint}: no such file")
     if args.checkpoint:
@@ -109,12 +111,23 @@ def load_model(args) -> DCVSMNet:
     return model.eval().to(device)
 
 
+def _max_disp(text: str) -> int:
+    """--max-disp: a positive multiple of DISPARITY_STRIDE, else argparse's one-line error naming the option."""
+    try:
+        value = int(text)
+    except ValueError:
+        value = 0
+    if value <= 0 or value % DISPARITY_STRIDE:
+        raise argparse.ArgumentTypeError(f"expected a positive multiple of {DISPARITY_STRIDE} such as 192, got {text!r}")
+    return value
+
+
 def add_model_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--checkpoint", help="weights: ours or the authors' .ckpt (default: the shipped weights)")
     parser.add_argument("--cost-volumes",
                         help="two (or one) of gwc, gwc_subtract, norm_correlation, concat, comma separated "
                              "(default gwc,norm_correlation; with --checkpoint: the variant it must hold)")
-    parser.add_argument("--max-disp", type=int,
+    parser.add_argument("--max-disp", type=_max_disp,
                         help="disparity range searched, a multiple of 32 (default: the checkpoint's; 192)")
     parser.add_argument("--device", default="cpu", help="cpu or cuda")
     parser.add_argument("--half", action="store_true", help="run in float16 (CUDA only)")
@@ -252,6 +265,8 @@ def find_pairs(left: str, right: str) -> list[tuple[pathlib.Path, pathlib.Path]]
         by_name: dict[str, pathlib.Path] = {}
         # Links too, broken or not: a broken one is an error only where it has a namesake.
         for f in files:
+            if f.name.startswith("."):  # "._<name>" AppleDouble files beside every file from macOS
+                continue
             if f.suffix.lower() in IMAGE_SUFFIXES and (f.is_file() or f.is_symlink()):
                 if f.name in by_name:  # a glob over several folders: which one pairs with the other side?
                     raise UsageError(f"{spec}: two images named {f.name} ({by_name[f.name]} and {f}); pairs "
@@ -593,7 +608,7 @@ def add_train_parser(sub) -> None:
     p.add_argument("--output-dir", required=True, help="checkpoints, log.jsonl and curves.png go here")
     p.add_argument("--cost-volumes", help="two (or one) of gwc, gwc_subtract, norm_correlation, concat "
                                           "(default gwc,norm_correlation)")
-    p.add_argument("--max-disp", type=int, default=192, help="disparity range, a multiple of 32")
+    p.add_argument("--max-disp", type=_max_disp, default=192, help="disparity range, a multiple of 32")
     p.add_argument("--epochs", type=int, help="default: the dataset's schedule")
     p.add_argument("--lr", type=float, help="initial learning rate (default 1e-3)")
     p.add_argument("--milestones", type=_ints, help="epochs at which the learning rate drops, e.g. 20,32,40")

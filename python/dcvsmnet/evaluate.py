@@ -316,6 +316,6 @@ def write_outputs(result: Evaluation, csv_path, json_path) -> None:
         writer.writerow({k: ("" if isinstance(v, float) and not math.isfinite(v) else
                              f"{v:.6g}" if isinstance(v, float) else v) for k, v in row.items()})
     with io.atomic_output(csv_path) as f:
-        f.write(text.getvalue().encode())
+        f.write(text.getvalue().encode(errors="surrogateescape"))  # a file name's bytes that are not UTF-8
     with io.atomic_output(json_path) as f:
         f.write(summary.encode())

@@ -11,6 +11,7 @@ half-written output behind.
 from __future__ import annotations
 
 import contextlib
+import io as _stdio
 import math
 import os
 import pathlib
@@ -62,11 +63,15 @@ def atomic_output(path, mode: str = "wb"):
 
 
 def check_parent_folders(path) -> None:
-    """Raises NotADirectoryError when the nearest existing parent of `path` is a file (no file can be
-    written there)."""
+    """Raises NotADirectoryError when the nearest existing parent of `path` is a file, FileNotFoundError
+    when it is a broken link (no file can be written there)."""
     path = pathlib.Path(path)
-    parent = next((p for p in path.parents if p.exists()), None)
-    if parent is not None and not parent.is_dir():
+    parent = next((p for p in path.parents if os.path.lexists(p)), None)  # a broken link too
+    if parent is None:
+        return
+    if not parent.exists():  # else mkdir fails after all the work with "File exists"
+        raise FileNotFoundError(f"{path}: {parent} is a link to {os.readlink(parent)}, which does not exist")
+    if not parent.is_dir():
         raise NotADirectoryError(f"{path}: {parent} is a file, not a folder")
 
 
@@ -102,7 +107,11 @@ def _umask() -> int:
 def _real_array(array, function: str) -> np.ndarray:
     """array as a numpy array of numbers (bool, int or float), or ValueError naming `function`."""
     if hasattr(array, "detach"):  # a torch.Tensor, perhaps one that requires grad or lives on a GPU
-        array = array.detach().cpu().numpy()
+        array = array.detach().cpu()
+        try:
+            array = array.numpy()
+        except TypeError:  # a dtype numpy lacks (bfloat16, float8): float32 holds its values
+            array = array.float().numpy()
     array = np.asarray(array)
     if not (np.issubdtype(array.dtype, np.number) or array.dtype == bool) or np.iscomplexobj(array):
         raise ValueError(f"{function} takes an array of real numbers, got dtype {array.dtype}")
@@ -121,8 +130,10 @@ def _read_bytes(path) -> bytes:
     path = pathlib.Path(path)
     if path.is_dir():
         raise UnreadableFileError(f"{path}: is a folder, not a file")
-    if not path.is_file():
+    if not path.exists():
         raise UnreadableFileError(f"{path}: no such file")
+    if not path.is_file():
+        raise UnreadableFileError(f"{path}: not a regular file (a pipe or device?)")
     try:
         return path.read_bytes()
     except OSError as error:
@@ -302,8 +313,10 @@ def read_npy(path) -> np.ndarray:
 
 def write_npy(path, array: np.ndarray) -> None:
     array = _real_array(array, "write_npy")
+    data = _stdio.BytesIO()  # np.save straight to a file reports a full disk without errno or file name
+    np.save(data, array, allow_pickle=False)
     with atomic_output(path) as f:
-        np.save(f, array, allow_pickle=False)
+        f.write(data.getbuffer())
 
 
 DISPARITY_READERS = {".pfm": read_pfm, ".png": read_kitti_disparity, ".npy": read_npy}
