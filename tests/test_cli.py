@@ -435,14 +435,20 @@ def test_a_max_disp_that_is_no_multiple_of_32_names_the_option(value, capsys):
                 in capsys.readouterr().err)
 
 
-def test_hidden_files_in_input_folders_are_left_out(tmp_path, capsys):
+def test_input_folders_list_every_format_read_image_decodes_and_no_hidden_files(tmp_path, capsys):
+    import cv2
+
+    image = np.random.default_rng(0).integers(0, 255, (64, 96, 3), dtype=np.uint8)
     for side in ("L", "R"):
-        left, _ = write_pair(tmp_path / side)
-        (tmp_path / side / "._left.png").write_bytes(b"AppleDouble")  # what macOS archives put beside a file
+        (tmp_path / side).mkdir()
+        for suffix in sorted(cli.IMAGE_SUFFIXES):
+            pixels = image[..., 0] if suffix == ".pgm" else image  # a .pgm is grey
+            assert cv2.imwrite(str(tmp_path / side / f"a{suffix[1:]}{suffix}"), pixels)  # "apng.png": one stem each
+        (tmp_path / side / "._apng.png").write_bytes(b"AppleDouble")  # what macOS archives put beside a file
     code, _, err = run(["infer", str(tmp_path / "L"), str(tmp_path / "R"), "-o", str(tmp_path / "out"),
                         "--format", "npy"] + FAST, capsys)
     assert code == 0, err
-    assert sorted(p.name for p in (tmp_path / "out").iterdir()) == ["left.npy", "right.npy"]
+    assert sorted(p.name for p in (tmp_path / "out").iterdir()) == sorted(f"a{s[1:]}.npy" for s in cli.IMAGE_SUFFIXES)
 
 
 def test_bench_and_export_may_name_the_swapped_pair(capsys):

@@ -35,7 +35,8 @@ from .metrics import bad_pixel_rate, d1_error, end_point_error
 from .model import INPUT_STRIDE, DCVSMNet
 from .pretrained import has_pretrained, load_pretrained
 
-IMAGE_SUFFIXES = {".png", ".jpg", ".jpeg", ".ppm", ".pgm", ".bmp", ".tif", ".tiff"}
+# The images of an input folder: what io.read_image decodes.
+IMAGE_SUFFIXES = {".png", ".jpg", ".jpeg", ".webp", ".ppm", ".pgm", ".pnm", ".bmp", ".tif", ".tiff"}
 
 
 class UsageError(ValueError):
