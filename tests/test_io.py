@@ -255,7 +255,10 @@ except OSError as error:
     print(error)
 """
     out = tmp_path / "sub" / f"d{suffix}"
-    result = subprocess.run([sys.executable, "-c", code, str(out)], capture_output=True, text=True, timeout=120)
+    # cwd: not the source tree, whose dcvsm_ext folder (without its compiled library in a clean clone)
+    # `python -c` would import before the installed one.
+    result = subprocess.run([sys.executable, "-c", code, str(out)], capture_output=True, text=True, timeout=120,
+                            cwd=tmp_path)
     assert result.returncode == 0, result.stderr
     assert result.stdout.strip() == f"[Errno 27] File too large: '{out}'", result.stdout
     assert list(tmp_path.iterdir()) == []  # no partial file, no temporary, no folder made
