@@ -352,6 +352,25 @@ def test_a_step_with_a_nan_leaves_the_weights_alone_and_is_logged(tmp_path, monk
     assert record["step"] == 3 and record["skipped_steps"] == 1 and np.isfinite(record["loss"])
 
 
+def test_a_nan_gradient_under_a_finite_loss_leaves_the_weights_alone(tmp_path):
+    """Without --clip-grad too: a gradient can be NaN where the loss is finite (an overflow, or torch's
+    CPU bfloat16 Conv3d weight gradient at 2 disparity levels), and one such update made every later
+    loss NaN."""
+    trainer = Trainer(TrainConfig("procedural", str(tmp_path), **TINY))
+    batch = next(trainer.batches())
+    before = [p.detach().clone() for p in trainer.model.parameters()]
+    statistics = [b.clone() for b in trainer.model.buffers()]
+    weight = next(trainer.model.parameters())
+    hook = weight.register_hook(lambda grad: torch.full_like(grad, float("nan")))
+    assert np.isnan(trainer.train_step(batch))
+    assert all(torch.equal(a, b) for a, b in zip(before, trainer.model.parameters()))
+    assert all(torch.equal(a, b) for a, b in zip(statistics, trainer.model.buffers()))
+    hook.remove()
+    assert np.isfinite(trainer.train_step(batch))
+    assert all(torch.isfinite(p).all() for p in trainer.model.parameters())
+    assert not all(torch.equal(a, b) for a, b in zip(before, trainer.model.parameters()))
+
+
 def test_a_resumed_run_needs_no_init_file(tmp_path):
     """--resume takes the weights from the run's state: the --init file it started from may be gone."""
     from dcvsmnet import DCVSMNet, save_checkpoint
@@ -442,7 +461,10 @@ def test_the_command_passes_holdout_every(tmp_path, monkeypatch):
 
 
 def test_bf16_mixed_precision_steps_train(tmp_path):
-    trainer = Trainer(TrainConfig("procedural", str(tmp_path), bf16=True, **TINY))
+    # 128 disparities: at TINY's 32 the coarsest hourglass level has 2, where torch 2.13's CPU bfloat16
+    # Conv3d weight gradient is now and then NaN (1 run in 4 here; oneDNN's, not ours, and absent at
+    # training sizes). train_step skips such a step (next test); this one checks that bf16 steps train.
+    trainer = Trainer(TrainConfig("procedural", str(tmp_path), bf16=True, **{**TINY, "max_disp": 128}))
     batch = next(trainer.batches())
     before = [p.detach().clone() for p in trainer.model.parameters()]
     losses = [trainer.train_step(batch) for _ in range(3)]

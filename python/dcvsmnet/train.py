@@ -453,13 +453,16 @@ class Trainer:
         if self.process.world_size > 1:
             dist.all_reduce(reported)  # SUM: gloo has no AVG
             reported = reported / self.process.world_size
-        value = reported.item()  # the step's one read back from the device
-        finite = math.isfinite(value)
+        # The gradients' norm, clipped or not: a finite loss can still have a NaN gradient (an overflow;
+        # on the CPU, torch 2.13's bfloat16 Conv3d weight gradient at 2 disparity levels now and then).
+        # The gradients are the same on every process after DDP's reduction, and so is their norm.
         if c.clip_grad is not None:
-            # The gradients are the same on every process after DDP's reduction, and so is their norm.
             norm = torch.nn.utils.clip_grad_norm_(self.model.parameters(), c.clip_grad)
-            finite = finite and bool(torch.isfinite(norm))
-        if not finite:  # a NaN or inf (a bad pixel in the data, an overflow) would make every weight NaN for good
+        else:
+            norm = torch.nn.utils.get_total_norm([p.grad for p in self.model.parameters() if p.grad is not None])
+        value, norm = torch.stack([reported.float(), norm.float()]).tolist()  # the step's one read back
+        if not (math.isfinite(value) and math.isfinite(norm)):
+            # A NaN or inf (a bad pixel in the data, an overflow) would make every weight NaN for good.
             self.optimizer.zero_grad(set_to_none=True)
             with torch.no_grad():
                 for live, kept in self._buffers:
