@@ -119,7 +119,8 @@ def _max_disp(text: str) -> int:
     except ValueError:
         value = 0
     if value <= 0 or value % DISPARITY_STRIDE:
-        raise argparse.ArgumentTypeError(f"expected a positive multiple of {DISPARITY_STRIDE} such as 192, got {text!r}")
+        raise argparse.ArgumentTypeError(f"expected a positive multiple of {DISPARITY_STRIDE} such as 192, "
+                                         f"got {text!r}")
     return value
 
 

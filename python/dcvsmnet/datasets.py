@@ -309,7 +309,8 @@ def load_sample(sample: StereoSample) -> dict:
 
 def read_calib(path) -> dict[str, float | str]:
     """Middlebury / ETH3D calib.txt -> {key: value}: numbers as float, camera matrices as text."""
-    text = io._read_bytes(path).decode("utf-8-sig", errors="replace")  # -sig: the BOM Notepad writes  # the readers' errors for a missing or unreadable file
+    # _read_bytes: the readers' errors for a missing or unreadable file; utf-8-sig: the BOM Notepad writes.
+    text = io._read_bytes(path).decode("utf-8-sig", errors="replace")
     values: dict[str, float | str] = {}
     for number, line in enumerate(text.splitlines(), 1):
         if not line.strip():

@@ -460,7 +460,7 @@ class Trainer:
             norm = torch.nn.utils.clip_grad_norm_(self.model.parameters(), c.clip_grad)
         else:
             norm = torch.nn.utils.get_total_norm([p.grad for p in self.model.parameters() if p.grad is not None])
-        value, norm = torch.stack([reported.float(), norm.float()]).tolist()  # the step's one read back
+        value, norm = torch.stack([reported, norm.to(reported.dtype)]).tolist()  # the step's one read back
         if not (math.isfinite(value) and math.isfinite(norm)):
             # A NaN or inf (a bad pixel in the data, an overflow) would make every weight NaN for good.
             self.optimizer.zero_grad(set_to_none=True)
