@@ -462,7 +462,7 @@ def test_the_command_passes_holdout_every(tmp_path, monkeypatch):
 
 def test_bf16_mixed_precision_steps_train(tmp_path):
     # 128 disparities: at TINY's 32 the coarsest hourglass level has 2, where torch 2.13's CPU bfloat16
-    # Conv3d weight gradient is now and then NaN (3 runs of 14 here; oneDNN's, not ours; none seen at
+    # Conv3d weight gradient is now and then NaN (5 runs of 25 here; oneDNN's, not ours; none seen at
     # training sizes). train_step skips such a step (test_a_nan_gradient_under_a_finite_loss_leaves_the_
     # weights_alone); this one checks that bf16 steps train.
     trainer = Trainer(TrainConfig("procedural", str(tmp_path), bf16=True, **{**TINY, "max_disp": 128}))
