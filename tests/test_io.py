@@ -239,11 +239,11 @@ def test_writers_take_tensors_of_dtypes_numpy_lacks(tmp_path):
 @pytest.mark.parametrize("suffix", [".pfm", ".png", ".npy"])
 def test_a_file_size_limit_names_the_output(tmp_path, suffix):
     """A real write error, in a child process under a 4 KiB file-size limit: np.save straight to the file
-    said only "problem writing element 512 to file", with no errno and no file name."""
+    said only "problem writing element ... to file", with no errno and no file name."""
     import subprocess
     import sys
 
-    code = f"""
+    code = """
 import resource, signal, sys
 import numpy as np
 from dcvsmnet import io
