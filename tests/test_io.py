@@ -4,6 +4,7 @@ import os
 
 import numpy as np
 import pytest
+import torch
 
 from dcvsmnet import io
 
@@ -218,19 +219,9 @@ def test_pfm_writer_refuses_empty_and_non_numeric(tmp_path):
     assert list(tmp_path.iterdir()) == []
 
 
-def test_writers_take_tensors_that_require_grad(tmp_path):
-    import torch
-
-    disparity = torch.full((2, 3), 1.5, requires_grad=True)
-    for suffix in (".pfm", ".png", ".npy"):
-        io.write_disparity(tmp_path / f"d{suffix}", disparity)
-        assert np.array_equal(io.read_disparity(tmp_path / f"d{suffix}"), np.full((2, 3), 1.5, np.float32))
-
-
-def test_writers_take_tensors_of_dtypes_numpy_lacks(tmp_path):
-    import torch
-
-    disparity = torch.full((2, 3), 1.5, dtype=torch.bfloat16)
+@pytest.mark.parametrize("options", [dict(requires_grad=True), dict(dtype=torch.bfloat16)])  # numpy has no bfloat16
+def test_writers_take_tensors_that_require_grad_or_have_a_dtype_numpy_lacks(tmp_path, options):
+    disparity = torch.full((2, 3), 1.5, **options)
     for suffix in (".pfm", ".png", ".npy"):
         io.write_disparity(tmp_path / f"d{suffix}", disparity)
         assert np.array_equal(io.read_disparity(tmp_path / f"d{suffix}"), np.full((2, 3), 1.5, np.float32))

@@ -26,7 +26,7 @@ from . import io
 from .backend import get_ops
 from .checkpoint import load_checkpoint
 from .config import DISPARITY_STRIDE, DCVSMNetConfig, check_max_disp_fits
-from .datasets import DATASETS, SPLITS, check_calib_size, list_samples, read_calib
+from .datasets import DATASETS, SPLITS, check_calib_size, is_hidden, list_samples, read_calib
 from .depth import StereoGeometry, disparity_to_depth
 from .evaluate import evaluate, get_protocol, output_paths, require_ground_truth
 from .export import INSTALL_HINT as EXPORT_INSTALL_HINT
@@ -113,15 +113,13 @@ def load_model(args) -> DCVSMNet:
 
 
 def _max_disp(text: str) -> int:
-    """--max-disp: a positive multiple of DISPARITY_STRIDE, else argparse's one-line error naming the option."""
+    """--max-disp: what DCVSMNetConfig takes (a positive multiple of DISPARITY_STRIDE), else argparse's
+    one-line error naming the option."""
     try:
-        value = int(text)
+        return DCVSMNetConfig(max_disp=int(text)).max_disp
     except ValueError:
-        value = 0
-    if value <= 0 or value % DISPARITY_STRIDE:
         raise argparse.ArgumentTypeError(f"expected a positive multiple of {DISPARITY_STRIDE} such as 192, "
-                                         f"got {text!r}")
-    return value
+                                         f"got {text!r}") from None
 
 
 def add_model_options(parser: argparse.ArgumentParser) -> None:
@@ -267,7 +265,7 @@ def find_pairs(left: str, right: str) -> list[tuple[pathlib.Path, pathlib.Path]]
         by_name: dict[str, pathlib.Path] = {}
         # Links too, broken or not: a broken one is an error only where it has a namesake.
         for f in files:
-            if f.name.startswith("."):  # "._<name>" AppleDouble files beside every file from macOS
+            if is_hidden(f):
                 continue
             if f.suffix.lower() in IMAGE_SUFFIXES and (f.is_file() or f.is_symlink()):
                 if f.name in by_name:  # a glob over several folders: which one pairs with the other side?

@@ -178,14 +178,14 @@ def _first(folders: list[pathlib.Path], name: str) -> pathlib.Path | None:
     return next((f / name for f in folders if (f / name).is_file()), None)
 
 
-def _hidden(path: pathlib.Path) -> bool:
+def is_hidden(path: pathlib.Path) -> bool:
     """A dot file, such as the "._<name>" AppleDouble files macOS archives put beside every file."""
     return path.name.startswith(".")
 
 
 def _kitti_samples(layout: _Layout, folder: pathlib.Path, split: str) -> list[StereoSample]:
     left_dir = folder / layout.left
-    lefts = sorted(p for p in left_dir.glob(KITTI_FRAME) if not _hidden(p) and p.is_file())
+    lefts = sorted(p for p in left_dir.glob(KITTI_FRAME) if not is_hidden(p) and p.is_file())
     if not lefts:
         raise ValueError(f"no samples: no {KITTI_FRAME} files in {left_dir}")
     samples = []
@@ -246,7 +246,7 @@ def _sceneflow_samples(layout: _Layout, root: pathlib.Path, split: str) -> list[
             continue
         searched.append(str(top))
         for left in sorted(top.rglob("*.png")):
-            if left.parent.name != layout.left or any(_hidden(pathlib.Path(p)) for p in left.relative_to(top).parts):
+            if left.parent.name != layout.left or any(is_hidden(pathlib.Path(p)) for p in left.relative_to(top).parts):
                 continue  # also files in hidden folders (.ipynb_checkpoints/left/...)
             rel = left.relative_to(frames)
             sequence = rel.parent.parent
