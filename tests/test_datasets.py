@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from dcvsmnet import io
-from dcvsmnet.datasets import DATASETS, SCENEFLOW_TEST_LEFT_OUT, StereoSample, list_samples, load_sample
+from dcvsmnet.datasets import DATASETS, FILE_LIST, SCENEFLOW_TEST_LEFT_OUT, StereoSample, list_samples, load_sample
 
 H, W = 64, 96
 
@@ -170,19 +170,43 @@ def write_sceneflow(root: pathlib.Path, count: int = 3) -> list[Design]:
     return designs
 
 
+LIST_FILE = "pairs.txt"
+
+
+def write_filelist(root: pathlib.Path, count: int = 2) -> list[Design]:
+    """Your own pairs, listed in root/pairs.txt: a "#" and a space in file names (the space quoted),
+    one absolute path, ground truth as .pfm (inf = none) and as a 16-bit .png, a comment, a blank line."""
+    designs = [design(k) for k in range(count)]
+    lines = ["# left right disparity", ""]
+    for k, d in enumerate(designs):
+        name = "a#0.png" if k == 0 else f"b {k}.png"
+        pair(root / "left", root / "right", name, k)
+        (root / "gt").mkdir(parents=True, exist_ok=True)
+        if k % 2:
+            write_png(root / "gt" / f"{k}.png", kitti16(d.gt))
+        else:
+            io.write_pfm(root / "gt" / f"{k}.pfm", np.where(d.gt > 0, d.gt, np.inf))
+        lines.append(f'"left/{name}" "{root / "right" / name}" gt/{k}.{"png" if k % 2 else "pfm"}')
+    (root / LIST_FILE).write_text("\n".join(lines) + "\n")
+    return designs
+
+
 WRITERS = {
     "kitti2015": lambda root: write_kitti(root, 2015),
     "kitti2012": lambda root: write_kitti(root, 2012),
     "middlebury2014": write_middlebury,
     "eth3d": write_eth3d,
     "sceneflow": write_sceneflow,
+    FILE_LIST: write_filelist,
 }
+ROOT_IN_FOLDER = {FILE_LIST: LIST_FILE}  # what list_samples takes as root in the folder a writer filled
 NAMES = {
     "kitti2015": ["000000_10", "000001_10"],
     "kitti2012": ["000000_10", "000001_10"],
     "middlebury2014": MIDDLEBURY_SCENES[:2],
     "eth3d": ETH3D_SCENES[:2],
     "sceneflow": [f"TEST/{s}/{q}/{f}" for s, q, f in SCENEFLOW_TEST],
+    FILE_LIST: ["left/a#0", "left/b 1"],
 }
 EVAL_SPLIT = {"sceneflow": "test"}
 
@@ -192,7 +216,7 @@ EVAL_SPLIT = {"sceneflow": "test"}
 @pytest.mark.parametrize("dataset", DATASETS)
 def test_each_layout_lists_and_loads_its_samples(tmp_path, dataset):
     designs = WRITERS[dataset](tmp_path)
-    samples = list_samples(dataset, tmp_path, EVAL_SPLIT.get(dataset, "train"))
+    samples = list_samples(dataset, tmp_path / ROOT_IN_FOLDER.get(dataset, ""), EVAL_SPLIT.get(dataset, "train"))
     assert [s.name for s in samples] == NAMES[dataset]
     for k, sample in enumerate(samples):
         assert isinstance(sample, StereoSample) and sample.left.is_file() and sample.right.is_file()
@@ -205,7 +229,7 @@ def test_each_layout_lists_and_loads_its_samples(tmp_path, dataset):
         assert data["disparity"].dtype == np.float32
         assert np.array_equal(data["disparity"], d.gt)  # inf (Middlebury, ETH3D) and KITTI's 0 -> 0
         assert data["nonoccluded"].dtype == bool
-        if dataset == "sceneflow":
+        if dataset in ("sceneflow", FILE_LIST):
             assert sample.nonoccluded is None and data["nonoccluded"].all()
         else:
             assert np.array_equal(data["nonoccluded"] & (d.gt > 0), d.noc & (d.gt > 0))
@@ -373,3 +397,34 @@ def test_macos_dot_files_and_folders_are_not_samples(tmp_path):
     samples = list_samples("sceneflow", tmp_path / "sf", "test")
     assert [s.name for s in samples] == NAMES["sceneflow"]
     assert load_sample(samples[0])["left"].shape == (H, W, 3)
+
+
+def test_a_file_list_names_the_line_of_each_problem(tmp_path):
+    write_filelist(tmp_path)
+    listed = tmp_path / LIST_FILE
+
+    def refused(text: str, message: str) -> None:
+        listed.write_text(text)
+        with pytest.raises(ValueError, match=message):
+            list_samples(FILE_LIST, listed)
+
+    refused("left/a#0.png\n", r"line 1 of .*pairs.txt: expected LEFT RIGHT \[DISPARITY\], got 1 fields")
+    refused("# a comment\nleft/a#0.png right/a#0.png gt/0.pfm more\n", "line 2 of .*: .* got 4 fields")
+    refused('"left/b 1.png right/a#0.png\n', "line 1 of .*pairs.txt: No closing quotation")
+    refused("left/a#0.png right/nope.png gt/0.pfm\n", r"right/nope.png: no such file \(the right image on line 1 of")
+    refused("left/a#0.png right/a#0.png\n", "line 1 of .* gives no DISPARITY: the train split needs ground truth")
+    refused("left/a#0.png right/a#0.png gt/0.pfm\n\nleft/a#0.png right/a#0.png gt/1.png\n",
+            "line 3 of .* repeats the pair name 'left/a#0' of line 1")
+    refused("left/a#0.png right/a#0.png left/a#0.tif\n", r"line 1 of .*: left/a#0.tif is not a disparity file \(.pfm, .png or .npy\)")
+    refused("# nothing yet\n\n", "no samples: .*pairs.txt lists no pairs")
+    listed.write_text("left/a#0.png right/a#0.png\n")
+    (sample,) = list_samples(FILE_LIST, listed, "test")
+    assert sample.disparity is None and load_sample(sample)["disparity"] is None
+    # Notepad's byte-order mark and line ends
+    listed.write_bytes(b"\xef\xbb\xbfleft/a#0.png right/a#0.png gt/0.pfm\r\n")
+    (sample,) = list_samples(FILE_LIST, listed)
+    assert sample.disparity == tmp_path / "gt" / "0.pfm"
+    with pytest.raises(ValueError, match="is a folder; the filelist dataset reads a text file"):
+        list_samples(FILE_LIST, tmp_path)
+    with pytest.raises(ValueError, match="file list .*nope.txt: no such file"):
+        list_samples(FILE_LIST, tmp_path / "nope.txt")

@@ -31,7 +31,7 @@ import torch
 from dcvsmnet import cli
 from dcvsmnet.cli import main
 from dcvsmnet.evaluate import PROTOCOLS, Evaluation, evaluate, output_paths, write_outputs
-from test_datasets import EVAL_SPLIT, NAMES, WRITERS, H, W, stub_predictor, write_kitti
+from test_datasets import EVAL_SPLIT, NAMES, ROOT_IN_FOLDER, WRITERS, H, W, stub_predictor, write_kitti
 
 # Per image: {metric: value}; rates in %, EPE in px.
 EXPECTED_ROWS = {
@@ -66,6 +66,12 @@ EXPECTED_ROWS = {
         {"EPE": 2784 / 1536, "D1": 100 * 384 / 1536, "pixels-all": 1536, "counted": True},
         {"pixels-all": 64, "counted": False},
     ],
+    "filelist": [
+        {"EPE-all": 13440 / 5120, "bad-1.0-all": 100 * 3840 / 5120, "bad-2.0-all": 100 * 2560 / 5120,
+         "bad-3.0-all": 100 * 2560 / 5120, "D1-all": 100 * 1024 / 5120, "pixels-all": 5120},
+        {"EPE-all": 5568 / 3072, "bad-1.0-all": 100 * 1920 / 3072, "bad-2.0-all": 100 * 768 / 3072,
+         "bad-3.0-all": 100 * 768 / 3072, "D1-all": 100 * 384 / 3072, "pixels-all": 3072},
+    ],
 }
 
 # The set: pixel-pooled for KITTI 2015 (its devkit sums counts), else the mean of the images' values.
@@ -80,6 +86,9 @@ EXPECTED_SUMMARY = {
     "eth3d": {"bad-1.0-noc": (3840 / 4480 + 1) * 50, "bad-1.0-all": (3840 / 5120 + 1920 / 3072) * 50,
               "EPE-noc": (13120 / 4480 + 4992 / 1920) / 2, "EPE-all": (13440 / 5120 + 5568 / 3072) / 2},
     "sceneflow": {"EPE": (13440 / 5120 + 2784 / 1536) / 2, "D1": (1024 / 5120 + 384 / 1536) * 50},
+    "filelist": {"EPE-all": (13440 / 5120 + 5568 / 3072) / 2, "bad-1.0-all": (3840 / 5120 + 1920 / 3072) * 50,
+                 "bad-2.0-all": (2560 / 5120 + 768 / 3072) * 50, "bad-3.0-all": (2560 / 5120 + 768 / 3072) * 50,
+                 "D1-all": (1024 / 5120 + 384 / 3072) * 50},
 }
 # The other convention, which the summary also reports.
 EXPECTED_OTHER = {
@@ -92,7 +101,8 @@ EXPECTED_OTHER = {
 @pytest.mark.parametrize("dataset", list(WRITERS))
 def test_every_metric_matches_the_hand_counts(tmp_path, dataset):
     designs = WRITERS[dataset](tmp_path / "data")
-    result = evaluate(stub_predictor(designs), dataset, tmp_path / "data", output_dir=tmp_path / "out")
+    root = tmp_path / "data" / ROOT_IN_FOLDER.get(dataset, "")
+    result = evaluate(stub_predictor(designs), dataset, root, output_dir=tmp_path / "out")
     assert [r["name"] for r in result.rows] == NAMES[dataset]
     for row, expected in zip(result.rows, EXPECTED_ROWS[dataset]):
         for key, value in expected.items():
@@ -289,6 +299,7 @@ def eval_errors(tmp_path):
     left.write_bytes(left.read_bytes()[:60])
     write_kitti(tmp_path / "sizes", 2015)
     cv2.imwrite(str(tmp_path / "sizes/training/image_3/000000_10.png"), np.zeros((H, W + 32, 3), np.uint8))
+    (tmp_path / "one_column.txt").write_text("# left right disparity\nk/training/image_2/000000_10.png\n")
 
     def cmd(dataset, root, *more):
         return ["eval", "--dataset", dataset, "--root", str(tmp_path / root), "-o", str(tmp_path / "out"), *more]
@@ -304,6 +315,8 @@ def eval_errors(tmp_path):
         (cmd("kitti2015", "k", "--split", "test"), "no ground truth for 1 of 1 samples"),
         (cmd("kitti2015", "k", "--limit", "0"), "--limit must be >= 1"),
         (cmd("kitti2015", "k", "--max-disp", "1024"), f"--max-disp 1024 exceeds the image width ({W} px, 96 padded)"),
+        (cmd("filelist", "k"), "k is a folder; the filelist dataset reads a text file of LEFT RIGHT [DISPARITY] lines"),
+        (cmd("filelist", "one_column.txt"), "line 2 of "),
     ]
 
 

@@ -416,6 +416,23 @@ def test_kitti_roots_that_repeat_images_or_leave_none_to_train_are_refused(tmp_p
         Trainer(TrainConfig("kitti", str(tmp_path / "run"), roots=(k15,)))
 
 
+def test_trains_on_a_list_of_your_own_pairs_and_validates_on_every_nth(tmp_path):
+    from test_datasets import LIST_FILE, write_filelist
+
+    write_filelist(tmp_path / "mine", count=2)
+    listed = str(tmp_path / "mine" / LIST_FILE)
+    config = TrainConfig("filelist", str(tmp_path / "run"), roots=(listed,), epochs=2,
+                         **{**TINY, "max_disp": 64, "crop": (64, 96), "batch_size": 1, "holdout_every": 2})
+    assert config.schedule.milestones == (300,) and config.schedule.gamma == 0.1  # KITTI's fine-tuning
+    assert train(config)["step"] == 2  # one image trains, one is held out
+    validation = [r for r in read_log(tmp_path / "run") if "val_epe" in r]
+    assert [r["val_images"] for r in validation] == [1, 1] and np.isfinite(validation[-1]["val_epe"])
+    with pytest.raises(ValueError, match="left/a#0.png is listed twice .*give each --root once"):
+        Trainer(TrainConfig("filelist", str(tmp_path / "again"), roots=(listed, listed), **TINY))
+    with pytest.raises(ValueError, match="dataset 'filelist' needs a root"):
+        TrainConfig("filelist", str(tmp_path / "again"))
+
+
 def test_a_resumed_run_refuses_files_that_changed(tmp_path):
     """The held-out images are chosen by position: an image added since the state was saved would move
     them, and the best checkpoint would be chosen across two validation sets."""
@@ -458,6 +475,8 @@ def test_the_command_passes_holdout_every(tmp_path, monkeypatch):
         assert main(["train", "--dataset", "kitti", "--root", str(tmp_path), "--output-dir", str(tmp_path / "r")]
                     + extra) == 0
         assert seen[-1].holdout_every == expected
+    assert main(["train", "--dataset", "filelist", "--root", "pairs.txt", "--output-dir", str(tmp_path / "r")]) == 0
+    assert (seen[-1].dataset, seen[-1].roots) == ("filelist", ("pairs.txt",))
 
 
 def test_bf16_mixed_precision_steps_train(tmp_path):

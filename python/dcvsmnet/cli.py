@@ -598,13 +598,15 @@ def train_command(args) -> int:
 
 def add_train_parser(sub) -> None:
     p = sub.add_parser("train", help="train or fine-tune (also under torchrun for DDP)",
-                       description="Train DCVSMNet on SceneFlow, KITTI or procedural scenes. Defaults follow the "
-                                   "paper: Adam, lr 1e-3 halved at epochs 20,32,40,48,56 of 60 (SceneFlow, procedural) "
-                                   "or 1e-3 then 1e-4 from epoch 300 of 600 (KITTI). Multi-GPU: "
+                       description="Train DCVSMNet on SceneFlow, KITTI, a list of your own pairs or procedural "
+                                   "scenes. Defaults follow the paper: Adam, lr 1e-3 halved at epochs 20,32,40,48,56 "
+                                   "of 60 (SceneFlow, procedural) or 1e-3 then 1e-4 from epoch 300 of 600 (KITTI, "
+                                   "filelist). Multi-GPU: "
                                    "torchrun --nproc_per_node N -m dcvsmnet train ...")
-    p.add_argument("--dataset", required=True, choices=["sceneflow", "kitti", "procedural"])
+    p.add_argument("--dataset", required=True, choices=["sceneflow", "kitti", "filelist", "procedural"])
     p.add_argument("--root", action="append",
-                   help="dataset folder (kitti: give a KITTI 2015 and/or a KITTI 2012 root, --root twice)")
+                   help="dataset folder (kitti: give a KITTI 2015 and/or a KITTI 2012 root, --root twice; "
+                        "filelist: a text file of LEFT RIGHT DISPARITY lines, see dcvsmnet.datasets)")
     p.add_argument("--output-dir", required=True, help="checkpoints, log.jsonl and curves.png go here")
     p.add_argument("--cost-volumes", help="two (or one) of gwc, gwc_subtract, norm_correlation, concat "
                                           "(default gwc,norm_correlation)")
@@ -617,7 +619,8 @@ def add_train_parser(sub) -> None:
     p.add_argument("--crop", type=_size, default=(256, 512), help="training crop HEIGHTxWIDTH")
     p.add_argument("--epoch-size", type=int, default=4000, help="procedural: scenes per epoch")
     p.add_argument("--holdout-every", type=int, default=10,
-                   help="kitti: every Nth image is held out for validation; 0 trains on all (the paper's setting)")
+                   help="kitti, filelist: every Nth image is held out for validation; 0 trains on all (the "
+                        "paper's setting)")
     p.add_argument("--val-size", type=int, default=32, help="procedural: held-out scenes")
     p.add_argument("--val-crop", type=_size, help="procedural: size of the held-out scenes (default --crop)")
     p.add_argument("--val-every", type=int, default=1, help="validate every N epochs")
@@ -682,10 +685,12 @@ def make_parser() -> argparse.ArgumentParser:
                        description="Score the network on a benchmark in its official layout. KITTI 2015: "
                                    "D1-bg/fg/all, EPE; KITTI 2012: Out-Noc/All at 3 and 4 px, EPE; Middlebury "
                                    "2014: bad-2.0, EPE; ETH3D: bad-1.0, EPE (non-occluded and all); SceneFlow: "
-                                   "EPE, D1 over 0 < gt < max-disp. The summary JSON says how images are "
+                                   "EPE, D1 over 0 < gt < max-disp; filelist (a text file of LEFT RIGHT DISPARITY "
+                                   "lines, your own pairs): EPE, bad-1/2/3, D1. The summary JSON says how images are "
                                    "averaged (pooled pixels for KITTI 2015, as its devkit).")
     p.add_argument("--dataset", required=True, metavar="NAME", help=f"one of {', '.join(DATASETS)}")
-    p.add_argument("--root", required=True, help="the dataset folder (see dcvsmnet.datasets for the layouts)")
+    p.add_argument("--root", required=True,
+                   help="the dataset folder, or filelist's list file (see dcvsmnet.datasets for the layouts)")
     p.add_argument("--split", metavar="SPLIT",
                    help=f"{' or '.join(SPLITS)} (default: the one with ground truth: test for sceneflow, else train)")
     p.add_argument("-o", "--output-dir", default=".",

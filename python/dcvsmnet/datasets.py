@@ -18,6 +18,12 @@ Supported layouts (root is the folder named first; the split folder itself is ac
                   TRAIN/TEST level, count as train; a root holding several of these folders
                   (FlyingThings3D/, Monkaa/, Driving/) lists them all. The final pass only. TEST
                   leaves out the 13 sequences the authors' test list does (SCENEFLOW_TEST_LEFT_OUT).
+  filelist        your own pairs: root is a text file with one pair per line, LEFT RIGHT [DISPARITY]
+                  (whitespace-separated, quoted as in a shell where a path holds spaces; relative
+                  paths start at the list file's folder; lines starting with # are comments). DISPARITY
+                  is .pfm, .png (16-bit, disparity x 256) or .npy; 0, inf and NaN mean unknown. The
+                  authors' filenames/*.txt lists read as they are from a copy in their data root. Both
+                  splits are the whole list; a sample is named by its left path without the suffix.
 
 The "train" split must have ground truth for every sample; on "test" it is used where present
 (SceneFlow's TEST has it, the benchmarks' test sets do not).
@@ -28,6 +34,7 @@ from __future__ import annotations
 import fnmatch
 import math
 import pathlib
+import shlex
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -85,7 +92,8 @@ LAYOUTS: dict[str, _Layout] = {
                      ("disp0GT.pfm",), "mask0nocc.png", {"calib": "calib.txt"}),
     "sceneflow": _Layout("sceneflow", {"train": "TRAIN", "test": "TEST"}, "left", "right", ("disparity",)),
 }
-DATASETS = tuple(LAYOUTS)
+FILE_LIST = "filelist"  # a text file naming the pairs (_listed_samples), not a folder layout
+DATASETS = (*LAYOUTS, FILE_LIST)
 KITTI_FRAME = "*_10.png"  # the reference frame of each KITTI pair (the _11 frames have no ground truth)
 SCENEFLOW_FRAMES = "frames_finalpass"
 # FlyingThings3D TEST sequences that the authors' filenames/sceneflow_test.txt (4370 of the 4500
@@ -104,11 +112,13 @@ def list_samples(dataset: str, root, split: str = "train") -> list[StereoSample]
     Raises ValueError naming the problem: an unknown dataset or split, a missing root, no samples
     (saying which folder was searched), a missing right image or (on "train") ground truth.
     """
-    if dataset not in LAYOUTS:
+    if dataset not in DATASETS:
         raise ValueError(f"unknown dataset {dataset!r}; known: {', '.join(DATASETS)}")
     if split not in SPLITS:
         raise ValueError(f"unknown split {split!r}; known: {', '.join(SPLITS)}")
     root = pathlib.Path(root)
+    if dataset == FILE_LIST:
+        return sorted(_listed_samples(root, split), key=lambda s: s.name)
     if not root.is_dir():
         raise ValueError(f"dataset root {root}: no such folder")
     layout = LAYOUTS[dataset]
@@ -262,6 +272,44 @@ def _sceneflow_samples(layout: _Layout, root: pathlib.Path, split: str) -> list[
     if not samples:
         where = ", ".join(searched) if searched else f"{root} (no {layout.splits[split]} folder)"
         raise ValueError(f"no samples: no {layout.left}/*.png under {where}")
+    return samples
+
+
+def _listed_samples(list_file: pathlib.Path, split: str) -> list[StereoSample]:
+    if list_file.is_dir():
+        raise ValueError(f"{list_file} is a folder; the filelist dataset reads a text file of "
+                         "LEFT RIGHT [DISPARITY] lines (see dcvsmnet.datasets)")
+    if not list_file.is_file():
+        raise ValueError(f"file list {list_file}: no such file")
+    # _read_bytes: the readers' errors for an unreadable file; utf-8-sig: a BOM; surrogateescape: any bytes.
+    text = io._read_bytes(list_file).decode("utf-8-sig", errors="surrogateescape")
+    samples, line_of = [], {}
+    for number, line in enumerate(text.splitlines(), 1):
+        if not line.strip() or line.lstrip().startswith("#"):
+            continue
+        where = f"line {number} of {list_file}"
+        try:
+            fields = shlex.split(line)  # not comments=True: that cuts a name such as "a#1.png"
+        except ValueError as error:  # "No closing quotation"
+            raise ValueError(f"{where}: {error}") from None
+        if len(fields) not in (2, 3):
+            raise ValueError(f"{where}: expected LEFT RIGHT [DISPARITY], got {len(fields)} fields: {line.strip()[:80]!r}")
+        if len(fields) == 2 and split == "train":
+            raise ValueError(f"{where} gives no DISPARITY: the train split needs ground truth "
+                             "(split 'test' lists pairs without it)")
+        if len(fields) == 3 and pathlib.PurePath(fields[2]).suffix.lower() not in io.DISPARITY_READERS:
+            raise ValueError(f"{where}: {fields[2]} is not a disparity file (.pfm, .png or .npy)")
+        what = ("left image", "right image", "ground truth")
+        # list_file.parent / f: a relative path starts at the list's folder, an absolute one stays as it is
+        left, right, *disparity = (_required(list_file.parent / f, f"the {w} on {where}") for f, w in zip(fields, what))
+        name = pathlib.PurePath(fields[0]).with_suffix("").as_posix()
+        if name in line_of:
+            raise ValueError(f"{where} repeats the pair name {name!r} of line {line_of[name]} (a pair is named "
+                             "by its left path without the suffix)")
+        line_of[name] = number
+        samples.append(StereoSample(name, left, right, disparity[0] if disparity else None))
+    if not samples:
+        raise ValueError(f"no samples: {list_file} lists no pairs")
     return samples
 
 

@@ -113,6 +113,11 @@ PROTOCOLS: dict[str, Protocol] = {
                "per-image values, then their mean; images with in-range pixels under 10 % of their "
                "valid pixels are left out; FlyingThings3D TEST without the 13 sequences their "
                "filenames/sceneflow_test.txt leaves out (4370 images)"),
+    "filelist": Protocol(
+        (Metric("EPE-all", "epe", "all"), _bad(1, "all"), _bad(2, "all"), _bad(3, "all"), Metric("D1-all", "d1", "all")),
+        pooled=False, split="train",
+        source="ours, for a list of your own pairs: every pixel with ground truth counts; per-image values, "
+               "then their mean"),
 }
 assert set(PROTOCOLS) == set(DATASETS)
 

@@ -1,10 +1,10 @@
 """Training: `dcvsm train` and `train(TrainConfig(...))`.
 
-One loop for the three data sources: SceneFlow and KITTI files (`datasets.list_samples`) and the
-procedural generator (`procedural.generate`, rendered on the training device). The defaults are the
+One loop for the data sources: SceneFlow, KITTI and a list of your own pairs (`datasets.list_samples`)
+and the procedural generator (`procedural.generate`, rendered on the training device). The defaults are the
 paper's: Adam (0.9, 0.999), lr 1e-3 halved at epochs 20, 32, 40, 48, 56 of 60 (SceneFlow; the
 procedural schedule has the same shape over epochs of `epoch_size` scenes) or 1e-3 then 1e-4 from
-epoch 300 of 600 (KITTI fine-tuning), loss weights 1.0 / 0.3 (`losses.disparity_loss`), random crops of
+epoch 300 of 600 (KITTI fine-tuning, and a list of your pairs), loss weights 1.0 / 0.3 (`losses.disparity_loss`), random crops of
 256x512, the authors' asymmetric colour jitter and occluding patch in the right view.
 
 Runs are exactly resumable: what a step sees depends only on (seed, epoch, position) (the data order
@@ -38,7 +38,7 @@ from . import _numpy_state, io
 # STATE_FILE: everything needed to resume
 from .checkpoint import STATE_FILE, load_checkpoint, load_error, save_checkpoint
 from .config import DCVSMNetConfig, check_max_disp_fits
-from .datasets import kitti_layout, list_samples, load_sample
+from .datasets import FILE_LIST, kitti_layout, list_samples, load_sample
 from .evaluate import PROTOCOLS, crop_sample
 from .inference import normalize, parse_device, predict
 from .losses import disparity_loss
@@ -67,7 +67,8 @@ SCHEDULES = {
     "kitti": Schedule(600, 1e-3, (300,), 0.1, 0.2),
     "procedural": Schedule(60, 1e-3, (20, 32, 40, 48, 56), 0.5, 0.5),
 }
-FILE_DATASETS = ("sceneflow", "kitti")
+SCHEDULES[FILE_LIST] = SCHEDULES["kitti"]  # your own pairs: fine-tuning, as on KITTI
+FILE_DATASETS = ("sceneflow", "kitti", FILE_LIST)
 MAX_SEED = 2**20  # training and validation seeds of different runs stay apart (see _training_seed)
 MAX_FIRST_SCENE = 2**39  # leaves a run 2**39 scenes below _training_seed's 2**40 per seed
 # What a resumed run must share with the one it continues (epochs may grow; the rest is free). The
@@ -90,7 +91,7 @@ class TrainConfig:
 
     dataset: str
     output_dir: str
-    roots: tuple[str, ...] = ()  # sceneflow: one root; kitti: KITTI 2015 and/or 2012 roots
+    roots: tuple[str, ...] = ()  # sceneflow: one root; kitti: KITTI 2015 and/or 2012 roots; filelist: list files
     cost_volumes: tuple[str, ...] = ("gwc", "norm_correlation")
     max_disp: int = 192
     epochs: int | None = None
@@ -103,7 +104,7 @@ class TrainConfig:
     val_size: int = 32  # procedural: held-out scenes (validation crop = `val_crop`)
     val_crop: tuple[int, int] | None = None  # procedural; default `crop`
     val_every: int = 1  # epochs
-    holdout_every: int = 10  # kitti: every Nth image is held out for validation; 0: train on all (the paper)
+    holdout_every: int = 10  # kitti, filelist: every Nth image is held out for validation; 0: train on all (the paper)
     checkpoint_every: int = 500  # steps
     log_every: int = 10  # steps
     max_steps: int | None = None  # stop (with a checkpoint) after this many steps in all
@@ -372,7 +373,8 @@ class Trainer:
                 raise ValueError(f"validation reads SceneFlow's TEST split, which {c.roots[0]} lacks "
                                  f"({error})") from None
         else:
-            samples = [s for root in c.roots for s in list_samples(kitti_layout(root), root, "train")]
+            samples = [s for root in c.roots
+                       for s in list_samples(FILE_LIST if c.dataset == FILE_LIST else kitti_layout(root), root, "train")]
             # A root named twice (or once as X, once as X/training) would train on held-out images.
             seen = {}
             for sample in samples:
