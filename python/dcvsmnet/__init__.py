@@ -4,7 +4,7 @@ from .backend import OpSet, get_ops
 from .checkpoint import load_checkpoint, save_checkpoint
 from .config import VARIANTS, DCVSMNetConfig, get_variant
 from .datasets import list_samples, load_sample
-from .depth import StereoGeometry, disparity_to_depth
+from .depth import StereoGeometry, disparity_to_depth, point_cloud
 from .evaluate import evaluate
 from .export import export_onnx
 from .fast import FastDCVSMNet, bfloat16_supported, optimize_for_inference
@@ -26,6 +26,7 @@ __all__ = [
     "save_checkpoint",
     "predict",
     "disparity_to_depth",
+    "point_cloud",
     "StereoGeometry",
     "load_pretrained",
     "has_pretrained",

@@ -27,7 +27,7 @@ from .backend import get_ops
 from .checkpoint import load_checkpoint
 from .config import DISPARITY_STRIDE, DCVSMNetConfig, check_max_disp_fits
 from .datasets import DATASETS, SPLITS, check_calib_size, is_hidden, list_samples, read_calib
-from .depth import StereoGeometry, disparity_to_depth
+from .depth import StereoGeometry, disparity_to_depth, point_cloud
 from .evaluate import evaluate, get_protocol, output_paths, require_ground_truth
 from .export import INSTALL_HINT as EXPORT_INSTALL_HINT
 from .inference import PADDINGS, parse_device, predict
@@ -291,8 +291,8 @@ def find_pairs(left: str, right: str) -> list[tuple[pathlib.Path, pathlib.Path]]
 
 
 def stereo_geometry(args) -> StereoGeometry | None:
-    """--calib, or --focal and --baseline (with --doffs): the geometry for depth output; None: disparity."""
-    given = [name for name in ("focal", "baseline", "doffs") if getattr(args, name) is not None]
+    """--calib, or --focal and --baseline (with --doffs, --cx, --cy): the geometry for depth output; None: disparity."""
+    given = [name for name in ("focal", "baseline", "doffs", "cx", "cy") if getattr(args, name) is not None]
     if args.calib is not None:
         if given:
             raise UsageError(f"--calib gives the geometry: leave out --{', --'.join(given)}")
@@ -302,9 +302,21 @@ def stereo_geometry(args) -> StereoGeometry | None:
     if args.focal is None or args.baseline is None:
         raise UsageError("depth needs --focal and --baseline (or --calib)")
     try:
-        return StereoGeometry(args.focal, args.baseline, args.doffs or 0.0)
+        return StereoGeometry(args.focal, args.baseline, args.doffs or 0.0, args.cx, args.cy)
     except ValueError as error:
         raise UsageError(f"--{error}") from None
+
+
+POINT_CLOUD = ".ply"
+OUTPUT_SUFFIXES = (*io.DISPARITY_WRITERS, POINT_CLOUD)
+
+
+def write_output(target: pathlib.Path, disparity: np.ndarray, geometry: StereoGeometry | None, left: np.ndarray) -> None:
+    """infer's output: the disparity, its depth (with a geometry) or its points coloured by the left image (.ply)."""
+    if target.suffix.lower() == POINT_CLOUD:
+        io.write_ply(target, *point_cloud(disparity, geometry, left))
+    else:
+        io.write_disparity(target, disparity if geometry is None else disparity_to_depth(disparity, geometry))
 
 
 def infer(args) -> int:
@@ -313,7 +325,7 @@ def infer(args) -> int:
     output = pathlib.Path(args.output)
     names_folder = args.output.endswith(("/", os.sep))  # "results.v2/" is a folder, whatever its suffix
     many = len(pairs) > 1 or output.is_dir() or not output.suffix or names_folder
-    if many and not names_folder and not output.is_dir() and output.suffix.lower() in io.DISPARITY_WRITERS:
+    if many and not names_folder and not output.is_dir() and output.suffix.lower() in OUTPUT_SUFFIXES:
         raise UsageError(f"{output}: {len(pairs)} pairs need an output folder, not a {output.suffix} file")
     if not many and args.format is not None and output.suffix.lower() != f".{args.format}":
         raise UsageError(f"--format is the file type in an output folder; {output} names the file (and type)")
@@ -324,11 +336,15 @@ def infer(args) -> int:
             raise UsageError(f"pairs of the same name but another suffix would both write {output / clashes[0]}: "
                              "rename one of them")
     else:
-        if output.suffix.lower() not in io.DISPARITY_WRITERS:
-            raise UsageError(f"{output}: unknown output format {output.suffix!r} (use .pfm, .png or .npy)")
+        if output.suffix.lower() not in OUTPUT_SUFFIXES:
+            raise UsageError(f"{output}: unknown output format {output.suffix!r} (use .pfm, .png, .npy or .ply)")
         targets = [output]
     if geometry is not None and targets[0].suffix.lower() == ".png":
-        raise UsageError("depth goes to .pfm or .npy files (float maps); .png holds KITTI disparities")
+        raise UsageError("depth goes to .pfm or .npy files (float maps) or .ply point clouds; .png holds KITTI "
+                         "disparities")
+    if geometry is None and targets[0].suffix.lower() == POINT_CLOUD:
+        raise UsageError("a .ply point cloud needs the cameras' geometry: --calib, or --focal and --baseline "
+                         "(with --cx, --cy)")
     if args.color:
         if many:
             raise UsageError("--color makes one picture: use it with one pair and an output file "
@@ -369,9 +385,9 @@ def infer(args) -> int:
                                            pad=args.pad))
             else:
                 disparities = [predict(model, l, r, pad=args.pad) for l, r in batch]
-            for disparity in disparities:
+            for disparity, (left, _) in zip(disparities, batch):
                 target = targets[written]
-                io.write_disparity(target, disparity if geometry is None else disparity_to_depth(disparity, geometry))
+                write_output(target, disparity, geometry, left)
                 written += 1
                 progress(target)
     except (ValueError, OSError, RuntimeError):  # main prints the error: say where the run stopped
@@ -665,17 +681,23 @@ def make_parser() -> argparse.ArgumentParser:
     p.add_argument("left", help="left image, folder or glob")
     p.add_argument("right", help="right image, folder or glob (matched to the left by file name)")
     p.add_argument("-o", "--output", required=True,
-                   help="output file (.pfm, .png = KITTI 16-bit x256, .npy), or a folder for many pairs")
-    p.add_argument("--format", choices=["pfm", "png", "npy"], help="file type in an output folder (default pfm)")
+                   help="output file (.pfm, .png = KITTI 16-bit x256, .npy; .ply = a point cloud, with the geometry "
+                        "below), or a folder for many pairs")
+    p.add_argument("--format", choices=["pfm", "png", "npy", "ply"], help="file type in an output folder (default pfm)")
     p.add_argument("--color", help="also write a colourised PNG of the disparity (one pair)")
     p.add_argument("--batch-size", type=int, default=1)
     p.add_argument("--overwrite", action="store_true")
-    depth = p.add_argument_group("depth instead of disparity (.pfm or .npy): focal * baseline / (disparity + doffs)")
+    depth = p.add_argument_group("depth instead of disparity (.pfm or .npy): focal * baseline / (disparity + doffs); "
+                                 "points (.ply: x right, y down, z forward, coloured by the left image)")
     depth.add_argument("--calib", help="a Middlebury / ETH3D calib.txt (cam0, baseline, doffs) for the images' "
                                        "own resolution")
     depth.add_argument("--focal", type=float, help="focal length in pixels of the input images")
     depth.add_argument("--baseline", type=float, help="the cameras' distance; the depth comes in its unit")
     depth.add_argument("--doffs", type=float, help="x-difference of the principal points in pixels (default 0)")
+    depth.add_argument("--cx", type=float, help="the left image's principal point, x in pixels (.ply; default: "
+                                                "the image centre)")
+    depth.add_argument("--cy", type=float, help="the left image's principal point, y in pixels (.ply; default: "
+                                                "the image centre)")
     add_model_options(p)
     add_fast_options(p)
     add_pad_option(p)

@@ -2,8 +2,8 @@
 
 Images: PNG, JPG, PPM/PGM and anything else OpenCV decodes -> uint8 [H, W, 3] RGB (grayscale is
 repeated to three channels). Disparities: PFM (float, both byte orders, one or three channels),
-KITTI 16-bit PNG (disparity x 256, 0 = invalid) and .npy. Every reader raises `UnreadableFileError`
-(a ValueError) naming the file when it is missing, truncated or not what it claims to be; every
+KITTI 16-bit PNG (disparity x 256, 0 = invalid) and .npy. Point clouds: binary PLY (written only).
+Every reader raises `UnreadableFileError` (a ValueError) naming the file when it is missing, truncated or not what it claims to be; every
 writer writes a temporary file beside the target and renames it, so a failed write never leaves a
 half-written output behind.
 """
@@ -317,6 +317,35 @@ def write_npy(path, array: np.ndarray) -> None:
     np.save(data, array, allow_pickle=False)
     with atomic_output(path) as f:
         f.write(data.getbuffer())
+
+
+def write_ply(path, points: np.ndarray, colors: np.ndarray | None = None) -> None:
+    """A point cloud as binary little-endian PLY (MeshLab, CloudCompare, Open3D and PCL read it): points
+    float [N, 3] (x, y, z; finite), colors uint8 [N, 3] RGB or None."""
+    points = _real_array(points, "write_ply") if np.size(points) else np.zeros((0, 3), np.float32)
+    if points.ndim != 2 or points.shape[1] != 3:
+        raise ValueError(f"write_ply takes points of shape [N, 3], got {points.shape}")
+    if not np.isfinite(points).all():
+        raise ValueError("write_ply takes finite points: leave out the pixels without a depth")
+    fields = [("x", "<f4"), ("y", "<f4"), ("z", "<f4")]
+    if colors is not None:
+        colors = np.asarray(colors)
+        if colors.dtype != np.uint8 or colors.shape != points.shape:
+            raise ValueError(f"write_ply takes colors as uint8 [N, 3] beside points {points.shape}, got "
+                             f"{colors.dtype} with shape {colors.shape}")
+        fields += [("red", "u1"), ("green", "u1"), ("blue", "u1")]
+    vertices = np.empty(len(points), dtype=fields)
+    for axis, name in enumerate("xyz"):
+        vertices[name] = points[:, axis]
+    if colors is not None:
+        for channel, name in enumerate(("red", "green", "blue")):
+            vertices[name] = colors[:, channel]
+    types = {"<f4": "float", "u1": "uchar"}
+    header = "".join(["ply\nformat binary_little_endian 1.0\n", f"element vertex {len(points)}\n",
+                      *(f"property {types[kind]} {name}\n" for name, kind in fields), "end_header\n"])
+    with atomic_output(path) as f:
+        f.write(header.encode("ascii"))
+        f.write(vertices.tobytes())
 
 
 DISPARITY_READERS = {".pfm": read_pfm, ".png": read_kitti_disparity, ".npy": read_npy}
