@@ -408,14 +408,18 @@ def test_a_file_list_names_the_line_of_each_problem(tmp_path):
         with pytest.raises(ValueError, match=message):
             list_samples(FILE_LIST, listed)
 
-    refused("left/a#0.png\n", r"line 1 of .*pairs.txt: expected LEFT RIGHT \[DISPARITY\], got 1 fields")
+    refused("left/a#0.png\n", r"line 1 of .*pairs.txt: expected LEFT RIGHT \[DISPARITY\], got 1 field: ")
     refused("# a comment\nleft/a#0.png right/a#0.png gt/0.pfm more\n", "line 2 of .*: .* got 4 fields")
-    refused('"left/b 1.png right/a#0.png\n', "line 1 of .*pairs.txt: No closing quotation")
+    refused('"left/b 1.png right/a#0.png\n', "line 1 of .*pairs.txt: No closing quotation .quote a path that holds")
     refused("left/a#0.png right/nope.png gt/0.pfm\n", r"right/nope.png: no such file \(the right image on line 1 of")
-    refused("left/a#0.png right/a#0.png\n", "line 1 of .* gives no DISPARITY: the train split needs ground truth")
-    refused("left/a#0.png right/a#0.png gt/0.pfm\n\nleft/a#0.png right/a#0.png gt/1.png\n",
-            "line 3 of .* repeats the pair name 'left/a#0' of line 1")
-    refused("left/a#0.png right/a#0.png left/a#0.tif\n", r"line 1 of .*: left/a#0.tif is not a disparity file \(.pfm, .png or .npy\)")
+    refused("left/a#0.png right/a#0.png\n", "line 1 of .* gives no DISPARITY, which training and evaluation need")
+    refused("left/a#0.png right/a#0.png gt/0.pfm\n\nleft/../left/a#0.png right/a#0.png gt/1.png\n",
+            "line 3 of .* lists the left image of line 1 again: left/../left/a#0.png")
+    (tmp_path / "left" / "a#0.jpg").write_bytes((tmp_path / "left" / "a#0.png").read_bytes())
+    refused("left/a#0.png right/a#0.png gt/0.pfm\nleft/a#0.jpg right/a#0.png gt/1.png\n",
+            "line 2 of .* repeats the pair name 'left/a#0' of line 1")
+    refused("left/a#0.png right/a#0.png left/a#0.tif\n",
+            r"line 1 of .*: left/a#0.tif is not a disparity file \(.pfm, .png or .npy\)")
     refused("# nothing yet\n\n", "no samples: .*pairs.txt lists no pairs")
     listed.write_text("left/a#0.png right/a#0.png\n")
     (sample,) = list_samples(FILE_LIST, listed, "test")

@@ -63,8 +63,8 @@ def test_a_disparity_near_zero_has_no_depth_rather_than_an_infinite_one():
     (dict(focal=500.0, baseline=-0.1), "baseline must be a positive number"),
     (dict(focal=500.0, baseline=1.0, doffs=float("inf")), "doffs must be a finite number"),
     (dict(focal=True, baseline=1.0), "focal must be a positive number"),
-    (dict(focal=500.0, baseline=1.0, cx=float("nan")), "cx must be a finite number or None"),
-    (dict(focal=500.0, baseline=1.0, cy="3"), "cy must be a finite number or None"),
+    (dict(focal=500.0, baseline=1.0, cx=float("nan")), "cx must be a finite number, got nan"),
+    (dict(focal=500.0, baseline=1.0, cy="3"), "cy must be a finite number, got '3'"),
     (dict(focal=500.0, baseline=1.0, doffs=None), "doffs must be a finite number, got None"),
 ])
 def test_geometry_rejects_bad_numbers(kwargs, match):
@@ -147,8 +147,10 @@ def test_points_are_each_pixels_ray_scaled_to_its_depth():
     assert colors.tolist() == [image[0, 0].tolist(), image[0, 1].tolist(), image[1, 1].tolist(), image[1, 2].tolist()]
     centred, none = point_cloud(disparity, StereoGeometry(100.0, 2.0))  # (cx, cy) = the centre, (1, 0.5)
     assert none is None and np.array_equal(centred, points)
-    with pytest.raises(ValueError, match=r"disparity must be a numpy array \[H, W\]"):
+    with pytest.raises(ValueError, match=r"disparity must be \[H, W\], got shape \(3,\)"):
         point_cloud(disparity[0], geometry)
+    with pytest.raises(ValueError, match="disparity must be a numpy array, got Tensor"):
+        point_cloud(torch.from_numpy(disparity), geometry)
     with pytest.raises(ValueError, match="image must be uint8 \\[H, W, 3\\] of the disparity's size"):
         point_cloud(disparity, geometry, image[:, :2])
 
@@ -166,6 +168,7 @@ def test_a_ply_file_holds_the_points_and_colours(tmp_path):
     assert "element vertex 0" in header and len(vertices) == 0 and vertices.dtype.names == ("x", "y", "z")
     for bad, match in [((points[:, :2], None), "points of shape \\[N, 3\\]"),
                        ((points * np.nan, None), "finite points"),
+                       ((np.array([[1e300, 0.0, 1.0]]), None), "finite points"),  # inf in float32
                        ((points, colors.astype(np.float32)), "colors as uint8 \\[N, 3\\]"),
                        ((points, colors[:1]), "colors as uint8 \\[N, 3\\]")]:
         with pytest.raises(ValueError, match=match):
@@ -175,9 +178,10 @@ def test_a_ply_file_holds_the_points_and_colours(tmp_path):
 
 def test_infer_writes_a_point_cloud(tmp_path, capsys):
     left, right = write_pair(tmp_path / "l")
-    geometry = ["--focal", "80", "--baseline", "0.1", "--cx", "40", "--cy", "30"]
-    for name in ("depth.npy", "cloud.ply"):
-        code, _, err = run(["infer", str(left), str(right), "-o", str(tmp_path / name)] + geometry + FAST, capsys)
+    geometry = ["--focal", "80", "--baseline", "0.1"]
+    for name, centre in (("depth.npy", []), ("cloud.ply", ["--cx", "40", "--cy", "30"])):
+        code, _, err = run(["infer", str(left), str(right), "-o", str(tmp_path / name)] + geometry + centre + FAST,
+                           capsys)
         assert code == 0, err
     depth = io.read_npy(tmp_path / "depth.npy")
     _, vertices = read_ply(tmp_path / "cloud.ply")
@@ -187,12 +191,19 @@ def test_infer_writes_a_point_cloud(tmp_path, capsys):
     np.testing.assert_allclose(vertices["x"], (columns - 40) * depth[rows, columns] / 80, rtol=1e-5, atol=1e-6)
     np.testing.assert_allclose(vertices["y"], (rows - 30) * depth[rows, columns] / 80, rtol=1e-5, atol=1e-6)
     image = io.read_image(left)
-    assert np.array_equal(vertices["red"], image[rows, columns, 0]) and np.array_equal(vertices["blue"], image[rows, columns, 2])
+    assert np.array_equal(vertices["red"], image[rows, columns, 0])
+    assert np.array_equal(vertices["blue"], image[rows, columns, 2])
+    # No pixel with a depth: an empty cloud, and a word on stderr.
+    code, _, err = run(["infer", str(left), str(right), "-o", str(tmp_path / "empty.ply"), "--focal", "80",
+                        "--baseline", "0.1", "--doffs", "-1000"] + FAST, capsys)
+    assert code == 0 and "empty.ply: no pixel has a depth" in err, err
+    assert len(read_ply(tmp_path / "empty.ply")[1]) == 0
 
 
 @pytest.mark.parametrize("extra, match", [
     (["-o", "OUT.ply"], "a .ply point cloud needs the cameras' geometry: --calib, or --focal and --baseline"),
     (["--calib", "CALIB", "--cx", "5"], "--calib gives the geometry: leave out --cx"),
+    (["--focal", "5", "--baseline", "1", "--cy", "5"], "--cx and --cy place the points of a .ply output; .npy files"),
     (["--focal", "500"], "needs --focal and --baseline"),
     (["--focal", "-5", "--baseline", "1"], "--focal must be a positive number"),
     (["--calib", "CALIB", "--focal", "5"], "--calib gives the geometry"),

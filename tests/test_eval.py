@@ -120,7 +120,9 @@ def test_every_metric_matches_the_hand_counts(tmp_path, dataset):
     assert all(summary["units"][k] == ("px" if k.startswith("EPE") else "%") for k in summary["metrics"])
 
     # The files hold the same numbers: standard JSON, a CSV row per image.
-    csv_path, json_path = output_paths(tmp_path / "out", dataset, summary["split"])
+    csv_path, json_path = output_paths(tmp_path / "out", dataset, summary["split"], root)
+    assert json_path.name == ("filelist_pairs_summary.json" if dataset == "filelist"  # named after the list
+                              else f"{dataset}_{summary['split']}_summary.json")
     on_disk = json.loads(json_path.read_text())
     for key, value in EXPECTED_SUMMARY[dataset].items():
         assert on_disk["metrics"][key] == pytest.approx(value, rel=1e-6)
@@ -260,6 +262,17 @@ def test_eval_command_end_to_end_with_the_stub(tmp_path, capsys, stub_model):
     code, _, err = run(argv + ["--overwrite", "--limit", "1"], capsys)
     assert code == 0, err
     assert json.loads(json_path.read_text())["images"] == 1
+
+
+def test_eval_command_on_a_file_list_names_its_outputs_after_the_list(tmp_path, capsys, stub_model):
+    stub_model(WRITERS["filelist"](tmp_path / "data"))
+    listed = tmp_path / "data" / ROOT_IN_FOLDER["filelist"]
+    code, out, err = run(["eval", "--dataset", "filelist", "--root", str(listed), "-o", str(tmp_path)], capsys)
+    assert code == 0, err
+    assert f"filelist {listed}: 2 images; mean of the per-image values" in out
+    assert any(line.startswith("| bad-2.0-all ") and line.rstrip(" |").endswith("37.50 %") for line in out.splitlines())
+    summary = json.loads((tmp_path / "filelist_pairs_summary.json").read_text())
+    assert summary["images"] == 2 and (tmp_path / "filelist_pairs_per_image.csv").is_file()
 
 
 def test_eval_command_runs_the_network(tmp_path, capsys, monkeypatch):

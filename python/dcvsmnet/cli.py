@@ -26,7 +26,7 @@ from . import io
 from .backend import get_ops
 from .checkpoint import load_checkpoint
 from .config import DISPARITY_STRIDE, DCVSMNetConfig, check_max_disp_fits
-from .datasets import DATASETS, SPLITS, check_calib_size, is_hidden, list_samples, read_calib
+from .datasets import DATASETS, FILE_LIST, SPLITS, check_calib_size, is_hidden, list_samples, read_calib
 from .depth import StereoGeometry, disparity_to_depth, point_cloud
 from .evaluate import evaluate, get_protocol, output_paths, require_ground_truth
 from .export import INSTALL_HINT as EXPORT_INSTALL_HINT
@@ -307,14 +307,18 @@ def stereo_geometry(args) -> StereoGeometry | None:
         raise UsageError(f"--{error}") from None
 
 
-POINT_CLOUD = ".ply"
-OUTPUT_SUFFIXES = (*io.DISPARITY_WRITERS, POINT_CLOUD)
+OUTPUT_SUFFIXES = (*io.DISPARITY_WRITERS, io.POINT_CLOUD_SUFFIX)
 
 
-def write_output(target: pathlib.Path, disparity: np.ndarray, geometry: StereoGeometry | None, left: np.ndarray) -> None:
+def write_output(target: pathlib.Path, disparity: np.ndarray, geometry: StereoGeometry | None,
+                 left: np.ndarray) -> None:
     """infer's output: the disparity, its depth (with a geometry) or its points coloured by the left image (.ply)."""
-    if target.suffix.lower() == POINT_CLOUD:
-        io.write_ply(target, *point_cloud(disparity, geometry, left))
+    if target.suffix.lower() == io.POINT_CLOUD_SUFFIX:
+        points, colors = point_cloud(disparity, geometry, left)
+        if not len(points):
+            print(f"dcvsm: {target}: no pixel has a depth (disparity + doffs <= 0 everywhere); the cloud is empty",
+                  file=sys.stderr)
+        io.write_ply(target, points, colors)
     else:
         io.write_disparity(target, disparity if geometry is None else disparity_to_depth(disparity, geometry))
 
@@ -342,13 +346,15 @@ def infer(args) -> int:
     if geometry is not None and targets[0].suffix.lower() == ".png":
         raise UsageError("depth goes to .pfm or .npy files (float maps) or .ply point clouds; .png holds KITTI "
                          "disparities")
-    if geometry is None and targets[0].suffix.lower() == POINT_CLOUD:
+    if geometry is None and targets[0].suffix.lower() == io.POINT_CLOUD_SUFFIX:
         raise UsageError("a .ply point cloud needs the cameras' geometry: --calib, or --focal and --baseline "
                          "(with --cx, --cy)")
+    if (args.cx, args.cy) != (None, None) and targets[0].suffix.lower() != io.POINT_CLOUD_SUFFIX:
+        raise UsageError(f"--cx and --cy place the points of a .ply output; {targets[0].suffix} files hold maps")
     if args.color:
         if many:
             raise UsageError("--color makes one picture: use it with one pair and an output file "
-                             f"(.pfm, .png or .npy; {output} names a folder)")
+                             f"(.pfm, .png, .npy or .ply; {output} names a folder)")
         if pathlib.Path(args.color).suffix.lower() != ".png":
             raise UsageError(f"--color {args.color}: the picture is a .png file")
         targets_and_picture = targets + [pathlib.Path(args.color)]
@@ -409,7 +415,7 @@ def evaluate_command(args) -> int:
     split = args.split or protocol.split
     if args.limit is not None and args.limit < 1:
         raise UsageError(f"--limit must be >= 1, got {args.limit}")
-    outputs = output_paths(args.output_dir, args.dataset, split)
+    outputs = output_paths(args.output_dir, args.dataset, split, args.root)
     for path in outputs:
         check_writable(path, args.overwrite)
     # The data is checked before the model is built: a wrong --root fails at once, in one line.
@@ -429,7 +435,8 @@ def evaluate_command(args) -> int:
                       description=description, pad=args.pad)
     summary = result.summary
     left_out = f", {len(summary['images_left_out'])} left out" if summary["images_left_out"] else ""
-    print(f"{args.dataset} {split}: {summary['images']} images{left_out}; {summary['averaging']}")
+    scored = args.root if args.dataset == FILE_LIST else split  # a list's splits are the whole list
+    print(f"{args.dataset} {scored}: {summary['images']} images{left_out}; {summary['averaging']}")
     print(_table(["metric", "value"], [[name, _value(v, summary["units"][name])]
                                        for name, v in summary["metrics"].items()], align="lr"))
     print(f"wrote {outputs[0]} and {outputs[1]}")
@@ -630,7 +637,7 @@ def add_train_parser(sub) -> None:
     p.add_argument("--epochs", type=int, help="default: the dataset's schedule")
     p.add_argument("--lr", type=float, help="initial learning rate (default 1e-3)")
     p.add_argument("--milestones", type=_ints, help="epochs at which the learning rate drops, e.g. 20,32,40")
-    p.add_argument("--lr-gamma", type=float, help="the factor of each drop (default 0.5; KITTI 0.1)")
+    p.add_argument("--lr-gamma", type=float, help="the factor of each drop (default 0.5; KITTI, filelist 0.1)")
     p.add_argument("--batch-size", type=int, default=8, help="in all (split over the torchrun processes)")
     p.add_argument("--crop", type=_size, default=(256, 512), help="training crop HEIGHTxWIDTH")
     p.add_argument("--epoch-size", type=int, default=4000, help="procedural: scenes per epoch")
@@ -716,7 +723,8 @@ def make_parser() -> argparse.ArgumentParser:
     p.add_argument("--split", metavar="SPLIT",
                    help=f"{' or '.join(SPLITS)} (default: the one with ground truth: test for sceneflow, else train)")
     p.add_argument("-o", "--output-dir", default=".",
-                   help="folder for <dataset>_<split>_per_image.csv and _summary.json (default: here)")
+                   help="folder for <dataset>_<split>_per_image.csv and _summary.json (filelist: "
+                        "filelist_<list name>_...; default: here)")
     p.add_argument("--limit", type=int, help="only the first N samples (sorted by name)")
     p.add_argument("--overwrite", action="store_true")
     add_model_options(p)

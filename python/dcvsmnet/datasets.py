@@ -19,11 +19,12 @@ Supported layouts (root is the folder named first; the split folder itself is ac
                   (FlyingThings3D/, Monkaa/, Driving/) lists them all. The final pass only. TEST
                   leaves out the 13 sequences the authors' test list does (SCENEFLOW_TEST_LEFT_OUT).
   filelist        your own pairs: root is a text file with one pair per line, LEFT RIGHT [DISPARITY]
-                  (whitespace-separated, quoted as in a shell where a path holds spaces; relative
-                  paths start at the list file's folder; lines starting with # are comments). DISPARITY
-                  is .pfm, .png (16-bit, disparity x 256) or .npy; 0, inf and NaN mean unknown. The
-                  authors' filenames/*.txt lists read as they are from a copy in their data root. Both
-                  splits are the whole list; a sample is named by its left path without the suffix.
+                  (whitespace-separated, quoted as in a shell where a path holds a space, a quote or a
+                  backslash; relative paths start at the list file's folder; lines starting with # are
+                  comments). DISPARITY is .pfm, .png (16-bit, disparity x 256) or .npy; 0, inf and NaN
+                  mean unknown. A GwcNet-style list (the authors' filenames/*.txt) reads as it is from a
+                  copy in its dataset's root. Both splits are the whole list ("train" needs a DISPARITY
+                  on every line); a sample is named by its left path without the suffix.
 
 The "train" split must have ground truth for every sample; on "test" it is used where present
 (SceneFlow's TEST has it, the benchmarks' test sets do not).
@@ -283,7 +284,7 @@ def _listed_samples(list_file: pathlib.Path, split: str) -> list[StereoSample]:
         raise ValueError(f"file list {list_file}: no such file")
     # _read_bytes: the readers' errors for an unreadable file; utf-8-sig: a BOM; surrogateescape: any bytes.
     text = io._read_bytes(list_file).decode("utf-8-sig", errors="surrogateescape")
-    samples, line_of = [], {}
+    samples, line_of = [], {}  # line_of: resolved left image, and pair name -> the line that gave it
     for number, line in enumerate(text.splitlines(), 1):
         if not line.strip() or line.lstrip().startswith("#"):
             continue
@@ -291,23 +292,27 @@ def _listed_samples(list_file: pathlib.Path, split: str) -> list[StereoSample]:
         try:
             fields = shlex.split(line)  # not comments=True: that cuts a name such as "a#1.png"
         except ValueError as error:  # "No closing quotation"
-            raise ValueError(f"{where}: {error}") from None
+            raise ValueError(f"{where}: {error} (quote a path that holds a quote, a space or a backslash, "
+                             "as in a shell)") from None
         if len(fields) not in (2, 3):
-            raise ValueError(f"{where}: expected LEFT RIGHT [DISPARITY], got {len(fields)} fields: {line.strip()[:80]!r}")
+            raise ValueError(f"{where}: expected LEFT RIGHT [DISPARITY], got {len(fields)} "
+                             f"field{'s' * (len(fields) > 1)}: {line.strip()[:80]!r}")
         if len(fields) == 2 and split == "train":
-            raise ValueError(f"{where} gives no DISPARITY: the train split needs ground truth "
-                             "(split 'test' lists pairs without it)")
+            raise ValueError(f"{where} gives no DISPARITY, which training and evaluation need on every line")
         if len(fields) == 3 and pathlib.PurePath(fields[2]).suffix.lower() not in io.DISPARITY_READERS:
             raise ValueError(f"{where}: {fields[2]} is not a disparity file (.pfm, .png or .npy)")
-        what = ("left image", "right image", "ground truth")
-        # list_file.parent / f: a relative path starts at the list's folder, an absolute one stays as it is
-        left, right, *disparity = (_required(list_file.parent / f, f"the {w} on {where}") for f, w in zip(fields, what))
+        # A relative path starts at the list's folder; an absolute one stays as it is.
+        left = _required(list_file.parent / fields[0], f"the left image on {where}")
+        right = _required(list_file.parent / fields[1], f"the right image on {where}")
+        disparity = _required(list_file.parent / fields[2], f"the ground truth on {where}") if fields[2:] else None
         name = pathlib.PurePath(fields[0]).with_suffix("").as_posix()
+        if left.resolve() in line_of:
+            raise ValueError(f"{where} lists the left image of line {line_of[left.resolve()]} again: {fields[0]}")
         if name in line_of:
             raise ValueError(f"{where} repeats the pair name {name!r} of line {line_of[name]} (a pair is named "
                              "by its left path without the suffix)")
-        line_of[name] = number
-        samples.append(StereoSample(name, left, right, disparity[0] if disparity else None))
+        line_of[left.resolve()] = line_of[name] = number
+        samples.append(StereoSample(name, left, right, disparity))
     if not samples:
         raise ValueError(f"no samples: {list_file} lists no pairs")
     return samples

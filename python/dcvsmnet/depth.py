@@ -40,8 +40,8 @@ class StereoGeometry:
                 raise ValueError(f"{name} must be a positive number, got {getattr(self, name)!r}")
         for name in ("doffs", "cx", "cy"):
             value = getattr(self, name)
-            if not (_finite_number(value) or (value is None and name != "doffs")):
-                raise ValueError(f"{name} must be a finite number{' or None' * (name != 'doffs')}, got {value!r}")
+            if not (_finite_number(value) or (value is None and name != "doffs")):  # cx, cy may be left out
+                raise ValueError(f"{name} must be a finite number, got {value!r}")
         for name in ("focal", "baseline", "doffs", "cx", "cy"):
             if getattr(self, name) is not None:  # plain floats in the arithmetic and the repr
                 object.__setattr__(self, name, float(getattr(self, name)))
@@ -94,9 +94,10 @@ def point_cloud(disparity: np.ndarray, geometry: StereoGeometry, image: np.ndarr
     x right, y down, z forward; the baseline's unit): float32 [N, 3] in row-major pixel order, and their
     colours uint8 [N, 3] from `image` (the left view, uint8 [H, W, 3]), or None without one.
     x = (u - cx) * z / focal, y = (v - cy) * z / focal at pixel column u, row v."""
-    if not isinstance(disparity, np.ndarray) or disparity.ndim != 2:
-        raise ValueError(f"disparity must be a numpy array [H, W], got "
-                         f"{getattr(disparity, 'shape', type(disparity).__name__)}")
+    if not isinstance(disparity, np.ndarray):
+        raise ValueError(f"disparity must be a numpy array, got {type(disparity).__name__}")
+    if disparity.ndim != 2:
+        raise ValueError(f"disparity must be [H, W], got shape {disparity.shape}")
     if image is not None and (not isinstance(image, np.ndarray) or image.dtype != np.uint8
                               or image.shape != (*disparity.shape, 3)):
         raise ValueError(f"image must be uint8 [H, W, 3] of the disparity's size {disparity.shape}, got "

@@ -29,7 +29,7 @@ import numpy as np
 import torch
 
 from . import io
-from .datasets import DATASETS, StereoSample, list_samples, load_sample
+from .datasets import DATASETS, FILE_LIST, StereoSample, list_samples, load_sample
 from .inference import check_padding, predict
 from .metrics import bad_pixel_rate, d1_error, end_point_error
 
@@ -114,7 +114,8 @@ PROTOCOLS: dict[str, Protocol] = {
                "valid pixels are left out; FlyingThings3D TEST without the 13 sequences their "
                "filenames/sceneflow_test.txt leaves out (4370 images)"),
     "filelist": Protocol(
-        (Metric("EPE-all", "epe", "all"), _bad(1, "all"), _bad(2, "all"), _bad(3, "all"), Metric("D1-all", "d1", "all")),
+        (Metric("EPE-all", "epe", "all"), _bad(1, "all"), _bad(2, "all"), _bad(3, "all"),
+         Metric("D1-all", "d1", "all")),
         pooled=False, split="train",
         source="ours, for a list of your own pairs: every pixel with ground truth counts; per-image values, "
                "then their mean"),
@@ -143,9 +144,11 @@ def get_protocol(dataset: str) -> Protocol:
     return PROTOCOLS[dataset]
 
 
-def output_paths(output_dir, dataset: str, split: str) -> tuple[pathlib.Path, pathlib.Path]:
-    """(per-image CSV, summary JSON) that `evaluate` writes into output_dir."""
-    stem = pathlib.Path(output_dir) / f"{dataset}_{split}"
+def output_paths(output_dir, dataset: str, split: str, root=None) -> tuple[pathlib.Path, pathlib.Path]:
+    """(per-image CSV, summary JSON) that `evaluate` writes into output_dir: <dataset>_<split>_per_image.csv
+    and _summary.json; for a file list (root) filelist_<its name without the suffix>_..."""
+    listed = dataset == FILE_LIST and root is not None  # its splits are the whole list
+    stem = pathlib.Path(output_dir) / f"{dataset}_{pathlib.Path(root).stem if listed else split}"
     return stem.with_name(stem.name + "_per_image.csv"), stem.with_name(stem.name + "_summary.json")
 
 
@@ -226,7 +229,7 @@ def evaluate(predictor, dataset: str, root=None, split: str | None = None, *,
                "seconds_per_image": seconds / len(samples), **summary}
     result = Evaluation(summary, rows)
     if output_dir is not None:
-        write_outputs(result, *output_paths(output_dir, dataset, split))
+        write_outputs(result, *output_paths(output_dir, dataset, split, root))
     return result
 
 

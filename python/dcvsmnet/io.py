@@ -3,9 +3,9 @@
 Images: PNG, JPG, PPM/PGM and anything else OpenCV decodes -> uint8 [H, W, 3] RGB (grayscale is
 repeated to three channels). Disparities: PFM (float, both byte orders, one or three channels),
 KITTI 16-bit PNG (disparity x 256, 0 = invalid) and .npy. Point clouds: binary PLY (written only).
-Every reader raises `UnreadableFileError` (a ValueError) naming the file when it is missing, truncated or not what it claims to be; every
-writer writes a temporary file beside the target and renames it, so a failed write never leaves a
-half-written output behind.
+Every reader raises `UnreadableFileError` (a ValueError) naming the file when it is missing, truncated
+or not what it claims to be; every writer writes a temporary file beside the target and renames it, so
+a failed write never leaves a half-written output behind.
 """
 
 from __future__ import annotations
@@ -322,9 +322,11 @@ def write_npy(path, array: np.ndarray) -> None:
 def write_ply(path, points: np.ndarray, colors: np.ndarray | None = None) -> None:
     """A point cloud as binary little-endian PLY (MeshLab, CloudCompare, Open3D and PCL read it): points
     float [N, 3] (x, y, z; finite), colors uint8 [N, 3] RGB or None."""
-    points = _real_array(points, "write_ply") if np.size(points) else np.zeros((0, 3), np.float32)
+    points = _real_array(points, "write_ply") if np.size(points) else np.zeros((0, 3))
     if points.ndim != 2 or points.shape[1] != 3:
         raise ValueError(f"write_ply takes points of shape [N, 3], got {points.shape}")
+    with np.errstate(over="ignore"):  # a value past float32's range becomes inf, refused below
+        points = points.astype(np.float32)
     if not np.isfinite(points).all():
         raise ValueError("write_ply takes finite points: leave out the pixels without a depth")
     fields = [("x", "<f4"), ("y", "<f4"), ("z", "<f4")]
@@ -350,6 +352,7 @@ def write_ply(path, points: np.ndarray, colors: np.ndarray | None = None) -> Non
 
 DISPARITY_READERS = {".pfm": read_pfm, ".png": read_kitti_disparity, ".npy": read_npy}
 DISPARITY_WRITERS = {".pfm": write_pfm, ".png": write_kitti_disparity, ".npy": write_npy}
+POINT_CLOUD_SUFFIX = ".ply"  # write_ply's
 
 
 def read_disparity(path) -> np.ndarray:

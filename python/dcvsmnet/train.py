@@ -4,8 +4,9 @@ One loop for the data sources: SceneFlow, KITTI and a list of your own pairs (`d
 and the procedural generator (`procedural.generate`, rendered on the training device). The defaults are the
 paper's: Adam (0.9, 0.999), lr 1e-3 halved at epochs 20, 32, 40, 48, 56 of 60 (SceneFlow; the
 procedural schedule has the same shape over epochs of `epoch_size` scenes) or 1e-3 then 1e-4 from
-epoch 300 of 600 (KITTI fine-tuning, and a list of your pairs), loss weights 1.0 / 0.3 (`losses.disparity_loss`), random crops of
-256x512, the authors' asymmetric colour jitter and occluding patch in the right view.
+epoch 300 of 600 (KITTI fine-tuning, and a list of your pairs), loss weights 1.0 / 0.3
+(`losses.disparity_loss`), random crops of 256x512, the authors' asymmetric colour jitter and occluding
+patch in the right view.
 
 Runs are exactly resumable: what a step sees depends only on (seed, epoch, position) (the data order
 is a seeded permutation per epoch, each sample's augmentation has its own seeded generator), and a
@@ -62,12 +63,13 @@ class Schedule:
     occlusion_patch_probability: float  # of the authors' occluding patch in the right view
 
 
+FINE_TUNING = Schedule(600, 1e-3, (300,), 0.1, 0.2)  # the authors' KITTI schedule
 SCHEDULES = {
     "sceneflow": Schedule(60, 1e-3, (20, 32, 40, 48, 56), 0.5, 0.5),
-    "kitti": Schedule(600, 1e-3, (300,), 0.1, 0.2),
+    "kitti": FINE_TUNING,
+    FILE_LIST: FINE_TUNING,  # your own pairs
     "procedural": Schedule(60, 1e-3, (20, 32, 40, 48, 56), 0.5, 0.5),
 }
-SCHEDULES[FILE_LIST] = SCHEDULES["kitti"]  # your own pairs: fine-tuning, as on KITTI
 FILE_DATASETS = ("sceneflow", "kitti", FILE_LIST)
 MAX_SEED = 2**20  # training and validation seeds of different runs stay apart (see _training_seed)
 MAX_FIRST_SCENE = 2**39  # leaves a run 2**39 scenes below _training_seed's 2**40 per seed
@@ -131,7 +133,8 @@ class TrainConfig:
         if not isinstance(self.roots, (tuple, list)) or not all(isinstance(r, str) for r in self.roots):
             raise ValueError(f"roots must be a tuple of folder paths (str), got {self.roots!r}")
         if self.dataset in FILE_DATASETS and not self.roots:
-            raise ValueError(f"dataset {self.dataset!r} needs a root folder (--root)")
+            what = "list file" if self.dataset == FILE_LIST else "folder"
+            raise ValueError(f"dataset {self.dataset!r} needs a root {what} (--root)")
         if self.dataset == "sceneflow" and len(self.roots) > 1:
             raise ValueError(f"sceneflow takes one --root (a folder holding FlyingThings3D/, Monkaa/ and "
                              f"Driving/ lists them all), got {len(self.roots)}")
@@ -373,8 +376,10 @@ class Trainer:
                 raise ValueError(f"validation reads SceneFlow's TEST split, which {c.roots[0]} lacks "
                                  f"({error})") from None
         else:
-            samples = [s for root in c.roots
-                       for s in list_samples(FILE_LIST if c.dataset == FILE_LIST else kitti_layout(root), root, "train")]
+            def layout(root: str) -> str:
+                return FILE_LIST if c.dataset == FILE_LIST else kitti_layout(root)
+
+            samples = [s for root in c.roots for s in list_samples(layout(root), root, "train")]
             # A root named twice (or once as X, once as X/training) would train on held-out images.
             seen = {}
             for sample in samples:
