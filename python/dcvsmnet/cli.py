@@ -688,14 +688,14 @@ def make_parser() -> argparse.ArgumentParser:
     p.add_argument("left", help="left image, folder or glob")
     p.add_argument("right", help="right image, folder or glob (matched to the left by file name)")
     p.add_argument("-o", "--output", required=True,
-                   help="output file (.pfm, .png = KITTI 16-bit x256, .npy; .ply = a point cloud, with the geometry "
-                        "below), or a folder for many pairs")
+                   help="output file (.pfm, .png = KITTI 16-bit x256, .npy; .ply = a point cloud coloured by the left "
+                        "image, x right, y down, z forward, with the geometry below), or a folder for many pairs")
     p.add_argument("--format", choices=["pfm", "png", "npy", "ply"], help="file type in an output folder (default pfm)")
     p.add_argument("--color", help="also write a colourised PNG of the disparity (one pair)")
     p.add_argument("--batch-size", type=int, default=1)
     p.add_argument("--overwrite", action="store_true")
     depth = p.add_argument_group("depth instead of disparity (.pfm or .npy): focal * baseline / (disparity + doffs); "
-                                 "points (.ply: x right, y down, z forward, coloured by the left image)")
+                                 "or points (.ply)")
     depth.add_argument("--calib", help="a Middlebury / ETH3D calib.txt (cam0, baseline, doffs) for the images' "
                                        "own resolution")
     depth.add_argument("--focal", type=float, help="focal length in pixels of the input images")
