@@ -343,13 +343,14 @@ def infer(args) -> int:
         if output.suffix.lower() not in OUTPUT_SUFFIXES:
             raise UsageError(f"{output}: unknown output format {output.suffix!r} (use .pfm, .png, .npy or .ply)")
         targets = [output]
-    if geometry is not None and targets[0].suffix.lower() == ".png":
+    kind = targets[0].suffix.lower()  # every target's: one file, or a folder of one --format
+    if geometry is not None and kind == ".png":
         raise UsageError("depth goes to .pfm or .npy files (float maps) or .ply point clouds; .png holds KITTI "
                          "disparities")
-    if geometry is None and targets[0].suffix.lower() == io.POINT_CLOUD_SUFFIX:
+    if geometry is None and kind == io.POINT_CLOUD_SUFFIX:
         raise UsageError("a .ply point cloud needs the cameras' geometry: --calib, or --focal and --baseline "
                          "(with --cx, --cy)")
-    if (args.cx, args.cy) != (None, None) and targets[0].suffix.lower() != io.POINT_CLOUD_SUFFIX:
+    if (args.cx, args.cy) != (None, None) and kind != io.POINT_CLOUD_SUFFIX:
         raise UsageError(f"--cx and --cy place the points of a .ply output; {targets[0].suffix} files hold maps")
     if args.color:
         if many:
@@ -378,7 +379,7 @@ def infer(args) -> int:
     check_max_disp(args, widths)
     model = build_model(args)
     max_disp = getattr(getattr(model, "config", None), "max_disp", 0)
-    if targets[0].suffix.lower() == ".png" and max_disp > io.KITTI_MAX_DISPARITY:
+    if kind == ".png" and max_disp > io.KITTI_MAX_DISPARITY:
         named = "--max-disp" if args.max_disp is not None else "the checkpoint's max_disp"
         raise UsageError(f"{named} {max_disp}: a KITTI 16-bit .png holds disparities up to "
                          f"{io.KITTI_MAX_DISPARITY:.3f} px; write .pfm or .npy")

@@ -305,13 +305,13 @@ def _listed_samples(list_file: pathlib.Path, split: str) -> list[StereoSample]:
         left = _required(list_file.parent / fields[0], f"the left image on {where}")
         right = _required(list_file.parent / fields[1], f"the right image on {where}")
         disparity = _required(list_file.parent / fields[2], f"the ground truth on {where}") if fields[2:] else None
-        name = pathlib.PurePath(fields[0]).with_suffix("").as_posix()
-        if left.resolve() in line_of:
-            raise ValueError(f"{where} lists the left image of line {line_of[left.resolve()]} again: {fields[0]}")
+        name, image = pathlib.PurePath(fields[0]).with_suffix("").as_posix(), left.resolve()
+        if image in line_of:
+            raise ValueError(f"{where} lists the left image of line {line_of[image]} again: {fields[0]}")
         if name in line_of:
             raise ValueError(f"{where} repeats the pair name {name!r} of line {line_of[name]} (a pair is named "
                              "by its left path without the suffix)")
-        line_of[left.resolve()] = line_of[name] = number
+        line_of[image] = line_of[name] = number
         samples.append(StereoSample(name, left, right, disparity))
     if not samples:
         raise ValueError(f"no samples: {list_file} lists no pairs")
