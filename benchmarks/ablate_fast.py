@@ -4,7 +4,8 @@ disparities, the shipped weights, random images, for float32 and bfloat16 at PyT
 precision settings and float32 with TF32 off ("fp32-ieee"); each rewrite is left out only in the
 precisions where it changes the model. Medians of synchronised calls after a warm-up (which captures
 the CUDA graph). A rewrite that does not pay on a card shows here first; the disparity differences to
-the all-rewrites model are rounding. (`_use_winograd_on_cuda` takes effect unless DCVSM_CUDA_WINOGRAD=0.)
+the all-rewrites model are rounding. (`_use_winograd_on_cuda` and `_unroll_depths_on_cuda` take effect
+unless DCVSM_CUDA_WINOGRAD=0.)
 
     python benchmarks/ablate_fast.py --out DIR [--rounds 30] [--height 384 --width 1248] [--device cuda]
 
@@ -32,6 +33,8 @@ REWRITES = {
     "_rewrite_transposed_convolutions": (lambda net: None, {"fp32", "bf16", "fp32-ieee"}),
     "_keep_in_float32": (lambda net: [], {"bf16"}),
     "_use_winograd_on_cuda": (lambda net: None, {"fp32-ieee"}),
+    "_unroll_depths_on_cuda": (lambda net: None, {"fp32-ieee"}),
+    "_pack_widths": (lambda net: None, {"fp32", "bf16", "fp32-ieee"}),
 }
 MEASURED = ("fp32", "bf16", "fp32-ieee")  # names of latency_vs_resolution.PRECISIONS
 

@@ -5,7 +5,8 @@
 #
 # Builds the extension in place (incrementally on a warm machine), then, in this order (the first stages
 # matter most when time runs short): the CUDA tests of the fast path's files (TESTS); the same-size 3x3
-# convolutions by Winograd against cuDNN with TF32 off (benchmarks/bench_conv3x3.py);
+# convolutions by Winograd against cuDNN with TF32 off (benchmarks/bench_conv3x3.py); the 2-D forms of
+# the slowest 3-D convolutions against cuDNN's (benchmarks/bench_conv3d_forms.py);
 # benchmarks/bench_fast.py on cuda (reference vs fast float32 / bfloat16 at 384x1248: batch 1 at default
 # precision and with TF32 off, batch 4); a kernel profile of the fast and the reference paths
 # (benchmarks/profile_fast.py); each rewrite left out in turn (benchmarks/ablate_fast.py); the network's
@@ -55,6 +56,9 @@ tail -2 "$R/tests.log"
 stage conv3x3 60 "$PY" -m pytest -q -p no:cacheprovider benchmarks/bench_conv3x3.py -k cuda \
   --benchmark-columns=min,median,max --benchmark-json="$R/bench_conv3x3_cuda.json"
 grep -E "^test_" "$R/conv3x3.log"
+stage conv3d 90 "$PY" -m pytest -q -p no:cacheprovider benchmarks/bench_conv3d_forms.py \
+  --benchmark-columns=min,median,max --benchmark-json="$R/bench_conv3d_forms.json"
+grep -E "^test_" "$R/conv3d.log"
 stage bench_fast 180 "$PY" -m pytest -q -p no:cacheprovider benchmarks/bench_fast.py -k cuda \
   --benchmark-columns=min,median,max --benchmark-json="$R/bench_fast_cuda.json"
 [ -f "$R/bench_fast_cuda.json" ] && "$PY" benchmarks/bench_fast.py "$R/bench_fast_cuda.json" | tee "$R/bench_fast_cuda.md"

@@ -23,8 +23,9 @@ from dcvsmnet import VARIANTS, DCVSMNet
 from dcvsmnet.blocks import Conv3d, ConvBnAct, ResidualBlock
 from dcvsmnet.evaluate import _as_predictor
 from dcvsmnet.fast import (FastDCVSMNet, _activation_slope, _ConvEpilogue, _FusedResidualBlock, _InFloat32,
-                           _OneDNNConvAct, _PhaseShuffle, _WinogradConvAct, _fuse_conv_epilogues,
-                           _is_phase_decomposable, _winograd_applies,
+                           _OneDNNConvAct, _PhaseShuffle, _WidthPacked, _WinogradConvAct, _depth_unroll_applies,
+                           _depth_unrolled_winograd, _fuse_conv_epilogues, _is_phase_decomposable,
+                           _width_packing_applies, _winograd_applies,
                            _keep_in_float32, _phase_conv, _rewrite_transposed_convolutions, _transform,
                            bfloat16_supported, fold_batchnorm, optimize_for_inference)
 
@@ -229,6 +230,77 @@ def test_odd_channel_3d_convolutions_stay_in_float32():
     torch.testing.assert_close(out, expected, rtol=1e-2, atol=1e-2)  # the input was rounded to bfloat16
 
 
+# ---- CUDA: 3-D convolutions as 2-D ones (run here on the CPU, in float64) --------------------------
+
+_CL3 = torch.channels_last_3d
+
+
+@pytest.mark.parametrize("slope", [None, 0.1])
+@pytest.mark.parametrize("kernel, pack, width", [((1, 5, 5), 4, 16), ((1, 3, 3), 4, 8), ((1, 3, 7), 2, 10),
+                                                 ((1, 5, 9), 8, 16), ((1, 1, 5), 4, 4)])
+def test_the_width_packed_convolution_is_the_3d_one(kernel, pack, width, slope):
+    """On the packed view (pack columns' channels side by side) the 2-D convolution computes the 1 x kh x kw
+    3-D one, borders included (widths of one packed column too), NDHWC out whatever the input's layout;
+    widths that are no multiple of the pack run the original module."""
+    torch.manual_seed(0)
+    conv = nn.Conv3d(8, 8, kernel, padding=(0, kernel[1] // 2, kernel[2] // 2)).double()
+    module = _ConvEpilogue(conv, slope)
+    packed = _WidthPacked(module, pack)
+    act = (lambda y: y) if slope is None else nn.LeakyReLU(slope)
+    x = torch.randn(2, 8, 3, 5, width, dtype=torch.float64)
+    expected = act(conv(x))
+    out = packed(x.contiguous(memory_format=_CL3))
+    assert out.shape == expected.shape and out.is_contiguous(memory_format=_CL3)
+    torch.testing.assert_close(out, expected, rtol=0, atol=1e-12)
+    from_ncdhw = packed(x)
+    assert from_ncdhw.is_contiguous(memory_format=_CL3) and torch.equal(from_ncdhw, out)
+    odd = torch.randn(1, 8, 2, 3, width + 1, dtype=torch.float64).contiguous(memory_format=_CL3)
+    assert torch.equal(packed(odd), module(odd))
+
+
+def test_width_packing_applies_to_the_8_channel_aggregation_only():
+    def epilogue(*args, **kwargs):
+        return _ConvEpilogue(nn.Conv3d(*args, **kwargs), None)
+
+    assert _width_packing_applies(epilogue(8, 8, (1, 5, 5), padding=(0, 2, 2)))
+    for other in (epilogue(8, 8, (1, 3, 3), padding=(0, 1, 1)), epilogue(16, 16, (1, 5, 5), padding=(0, 2, 2)),
+                  epilogue(8, 8, (1, 5, 5), padding=(0, 2, 2), stride=(1, 1, 2)),
+                  epilogue(8, 8, (1, 5, 5), padding=(0, 1, 1)), epilogue(8, 8, (3, 5, 5), padding=(1, 2, 2)),
+                  _ConvEpilogue(nn.Conv2d(8, 8, 5, padding=2), None), nn.Conv3d(8, 8, (1, 5, 5), padding=(0, 2, 2))):
+        assert not _width_packing_applies(other), other
+
+
+@pytest.mark.parametrize("chunk_slices", [None, 1, 2])  # None: one call a batch item
+@pytest.mark.parametrize("layout", [_CL3, torch.contiguous_format])  # CUDA's cost volumes are NCDHW
+@pytest.mark.parametrize("depth", [1, 5])
+@pytest.mark.parametrize("residual", [False, True])
+@pytest.mark.parametrize("channels", [(20, 8), (24, 8), (3, 2)])
+def test_the_depth_unrolled_winograd_is_the_3d_convolution(channels, residual, depth, layout, chunk_slices,
+                                                           monkeypatch):
+    """Every depth tap lands on its neighbour slice, across chunk borders too, and nothing past the ends."""
+    torch.manual_seed(1)
+    c, o = channels
+    if chunk_slices is not None:
+        monkeypatch.setattr(dcvsmnet.fast, "_DEPTH_UNROLL_CHUNK_ELEMENTS", chunk_slices * 6 * 10 * (c + 3 * o))
+    x = torch.randn(2, c, depth, 6, 10, dtype=torch.float64).contiguous(memory_format=layout)
+    weight, bias = torch.randn(o, c, 3, 3, 3, dtype=torch.float64), torch.randn(o, dtype=torch.float64)
+    shortcut = torch.randn(2, o, depth, 6, 10, dtype=torch.float64).contiguous(memory_format=_CL3) if residual else None
+    expected = F.conv3d(x, weight, bias, padding=1) + (0 if shortcut is None else shortcut)
+    out = _depth_unrolled_winograd(x, weight, bias, shortcut, 0.2)
+    assert out.is_contiguous(memory_format=_CL3)
+    torch.testing.assert_close(out, F.leaky_relu(expected, 0.2), rtol=0, atol=1e-10)
+
+
+def test_depth_unrolling_applies_to_same_size_3x3x3_convolutions_that_narrow_the_channels():
+    assert _depth_unroll_applies(nn.Conv3d(20, 8, 3, padding=1))
+    assert _depth_unroll_applies(nn.Conv3d(24, 8, 3, padding=1))
+    for other in (nn.Conv3d(1, 8, 3, padding=1), nn.Conv3d(8, 16, 3, padding=1), nn.Conv3d(8, 8, 3, padding=1),
+                  nn.Conv3d(20, 8, 3, padding=1, bias=False),
+                  nn.Conv3d(20, 8, 3, stride=2, padding=1), nn.Conv3d(20, 8, (1, 3, 3), padding=(0, 1, 1)),
+                  nn.Conv3d(20, 8, 3, padding=2, dilation=2), nn.Conv2d(20, 8, 3, padding=1)):
+        assert not _depth_unroll_applies(other), other
+
+
 # ---- the fast network against the eager one --------------------------------------------------------
 
 @pytest.mark.parametrize("variant, size", [("gwc_and_norm_correlation", (64, 128)),
@@ -253,6 +325,7 @@ def test_the_cuda_rewrites_compose(variant):
     net = copy.deepcopy(model)
     _transform(net, "cuda", torch.float64, channels_last=True)
     assert any(isinstance(m, _PhaseShuffle) for m in net.modules())
+    assert sum(isinstance(m, _WidthPacked) for m in net.modules()) == len(net.branches)  # each branch's aggregation
     assert not any(isinstance(m, _OneDNNConvAct) for m in net.modules())
     left, right = (t.contiguous(memory_format=torch.channels_last) for t in (left, right))
     torch.testing.assert_close(_eager(net, left, right), _eager(model, left, right), rtol=0, atol=1e-9)
@@ -272,10 +345,10 @@ def conv_precision():
 
 
 def test_the_cuda_float32_rewrites_use_winograd_only_with_tf32_off(monkeypatch, conv_precision):
-    """The CUDA float32 sequence, run here on the CPU: its 57 same-size 3x3 convolutions go to
-    conv3x3_winograd while cuDNN's float32 convolutions are IEEE, to cuDNN (here: the CPU's) while TF32 is
-    on, and either way the disparity is the eager network's up to float32 rounding. With
-    DCVSM_CUDA_WINOGRAD=0, and in NCHW, none goes to it."""
+    """The CUDA float32 sequence, run here on the CPU: its 57 same-size 3x3 convolutions (and, on large
+    volumes, its gwc stem) go to conv3x3_winograd while cuDNN's float32 convolutions are
+    IEEE, to cuDNN (here: the CPU's) while TF32 is on, and either way the disparity is the eager
+    network's up to float32 rounding. With DCVSM_CUDA_WINOGRAD=0, and in NCHW, none goes to it."""
     model = _model(seed=24)
     left, right = (t.contiguous(memory_format=torch.channels_last) for t in _images(1, 64, 128, seed=25))
     monkeypatch.setenv("DCVSM_CUDA_WINOGRAD", "0")
@@ -296,9 +369,21 @@ def test_the_cuda_float32_rewrites_use_winograd_only_with_tf32_off(monkeypatch, 
         error = (_eager(net, left, right) - expected).abs()
         assert len(calls) == winograd_calls
         assert error.median() < 1e-5 and (error < 1e-4).float().mean() > 0.99, (precision, error.median())
+    # The gwc stem (20 -> 8) runs depth-unrolled on conv3x3_winograd, one call, only with TF32 off and on
+    # volumes of _DEPTH_UNROLL_MIN_VOXELS or more: not at this size, with the threshold lowered yes.
+    unrolled = sum(m.depth_unrolled for m in net.modules() if isinstance(m, _ConvEpilogue))
+    assert unrolled == 1
+    monkeypatch.setattr(dcvsmnet.fast, "_DEPTH_UNROLL_MIN_VOXELS", 0)
+    for precision, winograd_calls in (("tf32", 0), ("ieee", 57 + unrolled)):
+        conv_precision(precision)
+        calls.clear()
+        error = (_eager(net, left, right) - expected).abs()
+        assert len(calls) == winograd_calls
+        assert error.median() < 1e-5 and (error < 1e-4).float().mean() > 0.99, (precision, error.median())
+    assert not any(m.depth_unrolled for m in off.modules() if isinstance(m, _ConvEpilogue))
     nchw = copy.deepcopy(model)
     _transform(nchw, "cuda", torch.float32, channels_last=False)
-    assert not any(m.winograd for m in nchw.modules() if isinstance(m, _ConvEpilogue))
+    assert not any(m.winograd or m.depth_unrolled for m in nchw.modules() if isinstance(m, _ConvEpilogue))
 
 
 @pytest.mark.parametrize("value, on", [(None, True), ("1", True), ("", True), ("0", False), ("false", False),
@@ -548,7 +633,32 @@ def no_tf32():
 
 
 @pytest.mark.parametrize("device", CUDA)
-def test_cuda_graph_replays_the_eager_fast_path(device, no_tf32):
+def test_cuda_2d_forms_of_3d_convolutions(device, no_tf32):
+    """On the card, in IEEE float32: the width-packed aggregation and the depth-unrolled Winograd against
+    cuDNN's 3-D convolution; the packed one under bf16 autocast too, loosely."""
+    torch.manual_seed(2)
+    conv = nn.Conv3d(8, 8, (1, 5, 5), padding=(0, 2, 2)).to(device)
+    packed = _WidthPacked(_ConvEpilogue(conv, 0.01))
+    x = torch.randn(1, 8, 12, 24, 80, device=device).contiguous(memory_format=_CL3)
+    expected = F.leaky_relu(conv(x), 0.01)
+    torch.testing.assert_close(packed(x), expected, rtol=1e-5, atol=1e-5)
+    with torch.autocast(device, dtype=torch.bfloat16):
+        torch.testing.assert_close(packed(x).float(), expected, rtol=2e-2, atol=2e-2)
+    # Winograd's float32 bound, as in tests/test_ops_winograd.py: 2e-5 of the convolution's largest value
+    for (c, o), layout in (((20, 8), torch.contiguous_format), ((24, 8), _CL3)):  # the gwc volume is NCDHW
+        x = torch.randn(1, c, 12, 24, 80, device=device).contiguous(memory_format=layout)
+        weight, bias = torch.randn(o, c, 3, 3, 3, device=device) / (27 * c) ** 0.5, torch.randn(o, device=device)
+        out = _depth_unrolled_winograd(x, weight, bias, None, None)
+        exact = F.conv3d(x.double(), weight.double(), None, padding=1)
+        assert (out - bias.view(-1, 1, 1, 1) - exact).abs().max() / exact.abs().max() < 2e-5, (c, o)
+
+
+@pytest.mark.parametrize("unroll_all", [False, True])
+@pytest.mark.parametrize("device", CUDA)
+def test_cuda_graph_replays_the_eager_fast_path(device, no_tf32, unroll_all, monkeypatch):
+    """With TF32 off; with unroll_all the gwc stem runs depth-unrolled even on these small volumes."""
+    if unroll_all:
+        monkeypatch.setattr(dcvsmnet.fast, "_DEPTH_UNROLL_MIN_VOXELS", 0)
     model = _model(seed=20, device=device)
     fast = optimize_for_inference(model, height=64, width=128)
     assert fast.graph_shapes == [(1, 3, 64, 128)]  # captured by optimize_for_inference

@@ -15,6 +15,10 @@ What it changes, in a deep copy (the model passed in is left as it is):
   TF32 on, cuDNN's tensor-core kernels are faster; DCVSM_CUDA_WINOGRAD=0 in the environment keeps them
   on cuDNN);
 - each hourglass's 16 -> 1 transposed convolution as an equivalent plain one (`_phase_conv`);
+- CUDA: each cost branch's 1x5x5 8 -> 8 aggregation as a 2-D convolution of 32 channels on the same
+  bytes (`_WidthPacked`), and in IEEE float32 the cost volumes' 3x3x3 stems that narrow the channels
+  (20 or 24 -> 8), on large volumes, as 2-D Winograd ones over their depth taps
+  (`_depth_unrolled_winograd`);
 - optionally bfloat16 (CUDA and CPU with AMX / avx512-bf16) or float16 (CUDA) convolutions under
   autocast, with the top-k regression and the upsampling kept in float32; on CUDA the odd-channel
   3-D convolutions in float32 too.
@@ -320,16 +324,22 @@ class _ConvEpilogue(nn.Module):
     x: Tensor[B, C_in, (D,) H, W] (, residual shaped like the output) -> Tensor[B, C_out, (D',) H', W']
     """
 
+    # Class-level defaults, so that a FastDCVSMNet pickled before a flag existed still runs.
+    winograd = False  # set by `_use_winograd_on_cuda`
+    depth_unrolled = False  # set by `_unroll_depths_on_cuda`
+
     def __init__(self, conv: nn.modules.conv._ConvNd, negative_slope: float | None) -> None:
         super().__init__()
         assert conv.bias is not None and conv.padding_mode == "zeros", conv
         self.conv, self.negative_slope = conv, negative_slope  # None: no activation; 0.0: ReLU
-        self.winograd = False  # set by `_use_winograd_on_cuda`
 
     def forward(self, x: torch.Tensor, residual: torch.Tensor | None = None) -> torch.Tensor:
         c = self.conv
-        if self.winograd and x.dtype == c.weight.dtype == torch.float32 and not _tf32_convolutions():
+        ieee_float32 = x.dtype == c.weight.dtype == torch.float32 and not _tf32_convolutions()
+        if self.winograd and ieee_float32:
             return dcvsm_ext.conv3x3_winograd(x, c.weight, c.bias, residual, self.negative_slope, c.dilation[0])
+        if self.depth_unrolled and ieee_float32 and x.shape[2:].numel() >= _DEPTH_UNROLL_MIN_VOXELS:
+            return _depth_unrolled_winograd(x, c.weight, c.bias, residual, self.negative_slope)
         if c.transposed:
             transposed = {4: F.conv_transpose2d, 5: F.conv_transpose3d}[c.weight.dim()]
             y = transposed(x, c.weight, None, c.stride, c.padding, c.output_padding, c.groups, c.dilation)
@@ -355,9 +365,10 @@ def _fuse_conv_epilogues(net: nn.Module) -> None:
 
 def _cuda_winograd_enabled() -> bool:
     """Unless DCVSM_CUDA_WINOGRAD is 0 (or false, off, no) in the environment: a way back to cuDNN for
-    IEEE float32, and how benchmarks/bench_fast.py times both. Measured on an H100 and an H200
-    (benchmarks/RESULTS.md, session 27): with TF32 off the whole fast path 1.4x faster than on cuDNN, and
-    with random weights within 5e-5 px of the reference."""
+    IEEE float32 (for the 3x3 2-D convolutions and the depth-unrolled stems alike), and how
+    benchmarks/bench_fast.py times both. Measured on an H100 and an H200 (benchmarks/RESULTS.md, session
+    28): with TF32 off the whole fast path 1.5x faster than on cuDNN, and with random weights within
+    5e-5 px of the reference."""
     return os.environ.get("DCVSM_CUDA_WINOGRAD", "1").strip().lower() not in ("0", "false", "off", "no")
 
 
@@ -367,6 +378,145 @@ def _use_winograd_on_cuda(net: nn.Module) -> None:
     for m in net.modules():
         if isinstance(m, _ConvEpilogue) and _winograd_applies(m.conv):
             m.winograd = True
+
+
+# ---- CUDA: 3-D convolutions as 2-D ones -----------------------------------------------------------
+# An NDHWC tensor [B, C, D, H, W] is, byte for byte, the NHWC tensor [B * D, C, H, W]; and, with P
+# neighbouring columns' channels side by side, [B * D, P * C, H, W / P]. The rewrites below run
+# 3-D convolutions that cuDNN does slowly as 2-D ones on those views (each layer's times against cuDNN's:
+# benchmarks/bench_conv3d_forms.py; the whole network's: benchmarks/RESULTS.md, session 28).
+
+_WIDTH_PACK = 4  # columns folded into the channels: the 8-channel aggregation becomes a 32-channel one
+
+
+def _width_packed_weight(weight: torch.Tensor, pack: int) -> tuple[torch.Tensor, int]:
+    """The weight [pack * O, pack * C, kh, 2 r + 1] and the width padding r of the 2-D convolution on the
+    packed view (its channel q * C + c at packed column j is channel c of column j * pack + q) that
+    computes the 1 x kh x kw convolution (odd kh, kw; padding (0, kh // 2, kw // 2)) of weight
+    [O, C, 1, kh, kw]: output column j * pack + s (packed channel s * O + o) reads, through tap k, input
+    column j * pack + s + k - kw // 2 = (j + t) * pack + q, so
+    W'[s * O + o, q * C + c, i, t + r] = w[o, c, 0, i, t * pack + q - s + kw // 2] (0 outside 0..kw-1)."""
+    out_channels, in_channels, _, kh, kw = weight.shape
+    half = kw // 2
+    reach = -(-half // pack)  # r: packed columns each side
+    packed = weight.new_zeros(pack, out_channels, pack, in_channels, kh, 2 * reach + 1)
+    for s in range(pack):
+        for q in range(pack):
+            for t in range(-reach, reach + 1):
+                k = t * pack + q - s + half
+                if 0 <= k < kw:
+                    packed[s, :, q, :, :, t + reach] = weight[:, :, 0, :, k]
+    return packed.reshape(pack * out_channels, pack * in_channels, kh, 2 * reach + 1), reach
+
+
+def _width_packing_applies(module: nn.Module) -> bool:
+    """A folded 1 x kh x kw 3-D convolution (odd kh, kw >= 5, same-size padding, stride 1) with 8 input
+    and 8 output channels: the cost branches' 1x5x5 aggregation. Packed 4 columns to 32 channels it runs
+    2.3x faster in bf16, 1.3x in TF32 and 1.6x in IEEE float32 on an H100 (benchmarks/bench_conv3d_forms.py).
+    (In a first, eager exploration the hourglasses' 1x3x3 ones of 16 and 32 channels and the 1 -> 1 cost
+    aggregation were no faster packed.)"""
+    c = getattr(module, "conv", None)
+    return (isinstance(module, _ConvEpilogue) and isinstance(c, nn.Conv3d)
+            and c.in_channels == c.out_channels == 8 and c.groups == 1 and c.kernel_size[0] == 1
+            and c.kernel_size[1] % 2 == 1 and c.kernel_size[2] % 2 == 1 and c.kernel_size[2] >= 5
+            and c.stride == (1, 1, 1) and c.dilation == (1, 1, 1)
+            and tuple(c.padding) == (0, c.kernel_size[1] // 2, c.kernel_size[2] // 2))
+
+
+class _WidthPacked(nn.Module):
+    """A `_ConvEpilogue` whose convolution `_width_packing_applies`, run as the 2-D convolution of
+    `_width_packed_weight` on the packed view of an NDHWC input (no copy in or out). An NCDHW input is
+    copied to NDHWC first, as cuDNN would copy it for its channels-last weight (the norm-correlation
+    stem's output is NCDHW: cuDNN keeps the layout of its one-channel input). A width that is no multiple
+    of the pack runs the original module.
+
+    x: Tensor[B, 8, D, H, W] -> Tensor[B, 8, D, H, W], NDHWC (for such a width: as the original returns it)
+    """
+
+    def __init__(self, module: _ConvEpilogue, pack: int = _WIDTH_PACK) -> None:
+        super().__init__()
+        c = module.conv
+        weight, reach = _width_packed_weight(c.weight.detach().to("cpu", torch.float64), pack)
+        plain = torch.nn.utils.skip_init(nn.Conv2d, weight.shape[1], weight.shape[0], tuple(weight.shape[2:]),
+                                         padding=(c.kernel_size[1] // 2, reach), device=c.weight.device,
+                                         dtype=c.weight.dtype)
+        with torch.no_grad():
+            plain.weight.copy_(weight)
+            plain.bias.copy_(c.bias.repeat(pack))
+        self.module, self.pack = module, pack
+        self.packed = _ConvEpilogue(plain, module.negative_slope)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        b, channels, d, h, w = x.shape
+        if w % self.pack:
+            return self.module(x)
+        x = x.contiguous(memory_format=torch.channels_last_3d)
+        packed = x.permute(0, 2, 3, 4, 1).view(b * d, h, w // self.pack, self.pack * channels).permute(0, 3, 1, 2)
+        y = self.packed(packed)  # [B * D, pack * O, H, W / pack], NHWC
+        out_channels = y.shape[1] // self.pack
+        return y.permute(0, 2, 3, 1).reshape(b, d, h, w, out_channels).permute(0, 4, 1, 2, 3)
+
+
+def _pack_widths(net: nn.Module) -> None:
+    """In place: every `_ConvEpilogue` whose convolution `_width_packing_applies` becomes a `_WidthPacked`."""
+    _replace_children(net, lambda child: _WidthPacked(child) if _width_packing_applies(child) else None)
+
+
+# A same-size 3x3x3 convolution is the sum over its three depth taps of 3x3 2-D convolutions of the
+# depth-batched view: in IEEE float32 those go to conv3x3_winograd. For the gwc stem (20 -> 8) on the
+# quarter-resolution cost volume (48x96x312 at 384x1248, 1.44 M voxels) that is 2.1x faster than cuDNN
+# on an H100 and 2.5x on an H200 (benchmarks/bench_conv3d_forms.py). That is the one volume measured:
+# the threshold below it is a guess (smaller volumes stay on cuDNN), as is the rule of stems only (an
+# uncommitted eager exploration found no clear gain for the hourglasses' 3x3x3 layers one level down).
+_DEPTH_UNROLL_MIN_VOXELS = 1 << 20
+# Depth slices per conv3x3_winograd call: at most this many elements of input and tap outputs (its
+# transform buffers take about 2.3x that again), so that the temporaries stay bounded for large
+# inputs and batches; 384x1248 at batch 1 is one call.
+_DEPTH_UNROLL_CHUNK_ELEMENTS = 1 << 26
+
+
+def _depth_unroll_applies(conv: nn.Module) -> bool:
+    """A 3x3x3 convolution of stride 1 and padding 1 with a bias and no groups that narrows the channels
+    (C -> O < C): the stems of the gwc, gwc_subtract and concat volumes (20 or 24 -> 8)."""
+    return (isinstance(conv, nn.Conv3d) and conv.kernel_size == (3, 3, 3) and conv.stride == (1, 1, 1)
+            and conv.padding == (1, 1, 1) and conv.dilation == (1, 1, 1) and conv.groups == 1
+            and conv.bias is not None and conv.out_channels < conv.in_channels and conv.padding_mode == "zeros")
+
+
+def _depth_unrolled_winograd(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor,
+                             residual: torch.Tensor | None, negative_slope: float | None) -> torch.Tensor:
+    """act(conv3d(x, weight, padding=1) + bias + residual) for a 3x3x3 weight [O, C, 3, 3, 3], by
+    conv3x3_winograd C -> 3 O over the depth slices [n, C, H, W] (the three depth taps' outputs Y_0, Y_1,
+    Y_2, tap-major), out[d] = Y_0[d - 1] + Y_1[d] + Y_2[d + 1] (zeros past the ends), then the epilogue.
+    The 3 O intermediate channels are cheap where O < C (`_depth_unroll_applies`). The slices go in
+    chunks of _DEPTH_UNROLL_CHUNK_ELEMENTS; an NDHWC x is read without a copy, an NCDHW one (CUDA's cost
+    volumes) copied a chunk at a time.
+
+    x: Tensor[B, C, D, H, W] (residual: shaped like the output) -> Tensor[B, O, D, H, W], NDHWC
+    """
+    b, c, d, h, w = x.shape
+    o = weight.shape[0]
+    taps, no_bias = weight.permute(2, 0, 1, 3, 4).reshape(3 * o, c, 3, 3), weight.new_zeros(3 * o)
+    total = x.new_zeros(b, d, h, w, o)
+    step = max(1, _DEPTH_UNROLL_CHUNK_ELEMENTS // (h * w * (c + 3 * o)))
+    for i in range(b):
+        for start in range(0, d, step):
+            stop = min(d, start + step)
+            slices = x[i, :, start:stop].permute(1, 2, 3, 0).reshape(stop - start, h, w, c).permute(0, 3, 1, 2)
+            y = dcvsm_ext.conv3x3_winograd(slices, taps, no_bias).permute(0, 2, 3, 1).view(stop - start, h, w, 3, o)
+            total[i, start + 1:stop + 1] += y[:min(stop, d - 1) - start, ..., 0, :]  # Y_0 of slice s -> out[s + 1]
+            total[i, start:stop] += y[..., 1, :]
+            total[i, max(start - 1, 0):stop - 1] += y[max(1 - start, 0):, ..., 2, :]  # Y_2 of s -> out[s - 1]
+    return dcvsm_ext.conv_epilogue(total.permute(0, 4, 1, 2, 3), bias, residual, negative_slope)
+
+
+def _unroll_depths_on_cuda(net: nn.Module) -> None:
+    """In place: every `_ConvEpilogue` whose convolution `_depth_unroll_applies` runs as
+    `_depth_unrolled_winograd` in float32 while TF32 is off for convolutions, on volumes of at least
+    _DEPTH_UNROLL_MIN_VOXELS voxels."""
+    for m in net.modules():
+        if isinstance(m, _ConvEpilogue) and _depth_unroll_applies(m.conv):
+            m.depth_unrolled = True
 
 
 # ---- CUDA, 16 bits: the few convolutions that are faster in float32 -------------------------------
@@ -663,6 +813,9 @@ def _transform(net: DCVSMNet, target: str, dtype: torch.dtype, channels_last: bo
         # Winograd's output is channels-last; DCVSM_CUDA_WINOGRAD=0 turns it off (_cuda_winograd_enabled).
         if target == "cuda" and dtype == torch.float32 and channels_last and _cuda_winograd_enabled():
             _use_winograd_on_cuda(net)
+            _unroll_depths_on_cuda(net)
+        if target == "cuda" and channels_last:
+            _pack_widths(net)
     _fuse_residual_sums(net)
     cuda_16_bits = target == "cuda" and dtype in _LOW_PRECISION
     in_float32 = _keep_in_float32(net) if cuda_16_bits else []
