@@ -346,9 +346,9 @@ def conv_precision():
 
 def test_the_cuda_float32_rewrites_use_winograd_only_with_tf32_off(monkeypatch, conv_precision):
     """The CUDA float32 sequence, run here on the CPU: its 57 same-size 3x3 convolutions (and, on large
-    volumes, its gwc stem) go to conv3x3_winograd while cuDNN's float32 convolutions are
-    IEEE, to cuDNN (here: the CPU's) while TF32 is on, and either way the disparity is the eager
-    network's up to float32 rounding. With DCVSM_CUDA_WINOGRAD=0, and in NCHW, none goes to it."""
+    volumes, its gwc stem) go to conv3x3_winograd while cuDNN's float32 convolutions are IEEE, to cuDNN
+    (here: the CPU's) while TF32 is on, and either way the disparity is the eager network's up to float32
+    rounding. With DCVSM_CUDA_WINOGRAD=0, and in NCHW, none goes to it."""
     model = _model(seed=24)
     left, right = (t.contiguous(memory_format=torch.channels_last) for t in _images(1, 64, 128, seed=25))
     monkeypatch.setenv("DCVSM_CUDA_WINOGRAD", "0")
