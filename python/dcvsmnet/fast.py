@@ -138,6 +138,20 @@ def _is_phase_decomposable(conv: nn.Module | None) -> bool:
 
 
 @torch.no_grad()
+def _conv_holding(conv_cls: type, weight: torch.Tensor, bias: torch.Tensor | None, padding,
+                  like: torch.Tensor) -> nn.modules.conv._ConvNd:
+    """A new `conv_cls` (stride 1) whose weight [C_out, C_in, k...] and bias are these, on `like`'s
+    device and in its dtype: how the rewrites below make the plain convolutions they compute. skip_init:
+    no random initialisation first (it would advance the caller's RNG)."""
+    conv = torch.nn.utils.skip_init(conv_cls, weight.shape[1], weight.shape[0], tuple(weight.shape[2:]),
+                                    padding=padding, bias=bias is not None, device=like.device, dtype=like.dtype)
+    conv.weight.copy_(weight)
+    if bias is not None:
+        conv.bias.copy_(bias)
+    return conv
+
+
+@torch.no_grad()
 def _phase_conv(conv: nn.modules.conv._ConvTransposeNd) -> nn.modules.conv._ConvNd:
     """The plain convolution (kernel 3, padding 1) with C_out * 2^k output channels, channel
     c * 2^k + phase, whose phases `_PhaseShuffle` interleaves into `conv`'s output (k spatial dims)."""
@@ -148,14 +162,9 @@ def _phase_conv(conv: nn.modules.conv._ConvTransposeNd) -> nn.modules.conv._Conv
     # W'[o, a.., i, t..] = w[i, o, k..] * prod_d TAPS[a_d, t_d, k_d]
     terms = [f"io{spatial}"] + [f"{phases[d]}{taps[d]}{spatial[d]}" for d in range(k)]
     folded = torch.einsum(",".join(terms) + f"->o{phases}i{taps}", weight, *[_PHASE_TAPS] * k)
-    # skip_init: no random initialisation (it would advance the caller's RNG), the weights are set below
-    plain = torch.nn.utils.skip_init({2: nn.Conv2d, 3: Conv3d}[k], c_in, c_out * 2 ** k, 3, padding=1,
-                                     bias=conv.bias is not None, device=conv.weight.device,
-                                     dtype=conv.weight.dtype)
-    plain.weight.copy_(folded.reshape(plain.weight.shape))
-    if conv.bias is not None:
-        plain.bias.copy_(conv.bias.repeat_interleave(2 ** k))
-    return plain
+    bias = None if conv.bias is None else conv.bias.repeat_interleave(2 ** k)
+    return _conv_holding({2: nn.Conv2d, 3: Conv3d}[k], folded.reshape(c_out * 2 ** k, c_in, *(3,) * k), bias, 1,
+                         conv.weight)
 
 
 def _layout_of(x: torch.Tensor) -> torch.memory_format:
@@ -437,12 +446,7 @@ class _WidthPacked(nn.Module):
         super().__init__()
         c = module.conv
         weight, reach = _width_packed_weight(c.weight.detach().to("cpu", torch.float64), pack)
-        plain = torch.nn.utils.skip_init(nn.Conv2d, weight.shape[1], weight.shape[0], tuple(weight.shape[2:]),
-                                         padding=(c.kernel_size[1] // 2, reach), device=c.weight.device,
-                                         dtype=c.weight.dtype)
-        with torch.no_grad():
-            plain.weight.copy_(weight)
-            plain.bias.copy_(c.bias.repeat(pack))
+        plain = _conv_holding(nn.Conv2d, weight, c.bias.detach().repeat(pack), (c.kernel_size[1] // 2, reach), c.weight)
         self.module, self.pack = module, pack
         self.packed = _ConvEpilogue(plain, module.negative_slope)
 
