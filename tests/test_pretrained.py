@@ -28,7 +28,7 @@ def test_shipped_weights_beat_sgbm_on_motorcycle(motorcycle):
     theirs = score(sgbm(left, right), gt)
     assert theirs["bad-2.0"] == pytest.approx(18.0, abs=0.5)  # the figure for these parameters
     assert ours["bad-2.0"] < theirs["bad-2.0"] and ours["EPE"] < theirs["EPE"], (ours, theirs)
-    assert ours["bad-2.0"] < 10.4 and ours["EPE"] < 1.40, ours  # the shipped file's figures (10.14 %, 1.36 px)
+    assert ours["bad-2.0"] < 10.1 and ours["EPE"] < 1.40, ours  # the shipped file's figures (9.89 %, 1.37 px)
 
 
 def test_the_weights_do_not_depend_on_the_disparity_range():
