@@ -7,7 +7,10 @@ and LeakyReLU (`conv_epilogue`), cuDNN autotuned, the weights channels-last as i
   and with TF32 off (`ieee`), on an NDHWC volume;
 - the stems 3x3x3 20 -> 8 (gwc, gwc_subtract) and 24 -> 8 (concat; not in the default network) as
   `dcvsmnet.fast._depth_unrolled_winograd` (2-D Winograd over the depth taps), with TF32 off only (the
-  fast path uses it there alone), on an NCDHW volume (as the CUDA volume ops return it) and an NDHWC one.
+  fast path uses it there alone), on an NCDHW volume (as the CUDA volume ops return it) and an NDHWC one;
+- the same form for the hourglasses' 3x3x3 16 -> 16 on the eighth-resolution volume [1, 16, 24, 48, 156]
+  (six a forward), which the fast path leaves to cuDNN (`_depth_unroll_applies` takes only narrowing
+  convolutions, and `_DEPTH_UNROLL_MIN_VOXELS` only large volumes): measured to show whether it should.
 
     pytest benchmarks/bench_conv3d_forms.py --benchmark-columns=min,median,max
 
@@ -31,12 +34,13 @@ from latency_vs_resolution import precision  # beside this file
 pytestmark = pytest.mark.skipif(not (torch.cuda.is_available() and dcvsm_ext.has_cuda()),
                                 reason="needs a CUDA build and GPU")
 VOLUME = (48, 96, 312)
+HOURGLASS_VOLUME = (24, 48, 156)
 SLOPE = 0.01
 SETTINGS = {"bf16": "default", "tf32": "default", "ieee": "tf32-off"}  # latency_vs_resolution's names
 
 
-def _volume(channels: int, gen: torch.Generator, layout=torch.channels_last_3d) -> torch.Tensor:
-    return torch.randn(1, channels, *VOLUME, generator=gen).cuda().contiguous(memory_format=layout)
+def _volume(channels: int, gen: torch.Generator, layout=torch.channels_last_3d, size=VOLUME) -> torch.Tensor:
+    return torch.randn(1, channels, *size, generator=gen).cuda().contiguous(memory_format=layout)
 
 
 def _timed(benchmark, fn, bf16: bool):
@@ -74,13 +78,14 @@ def test_aggregation_1x5x5(benchmark, mode, impl):
 
 
 @pytest.mark.parametrize("layout", ["ncdhw", "ndhwc"])
-@pytest.mark.parametrize("channels", [(20, 8), (24, 8)])
+@pytest.mark.parametrize("case", [(20, 8, VOLUME), (24, 8, VOLUME), (16, 16, HOURGLASS_VOLUME)],
+                         ids=["20-8", "24-8", "16-16-hourglass"])
 @pytest.mark.parametrize("impl", ["cudnn-3d", "depth-unrolled-winograd"])
-def test_3x3x3_ieee(benchmark, channels, layout, impl):
-    c, o = channels
-    benchmark.group = f"3x3x3 {c}->{o} at 48x96x312, {layout}, ieee"
+def test_3x3x3_ieee(benchmark, case, layout, impl):
+    c, o, size = case
+    benchmark.group = f"3x3x3 {c}->{o} at {'x'.join(map(str, size))}, {layout}, ieee"
     gen = torch.Generator().manual_seed(1)
-    x = _volume(c, gen, torch.contiguous_format if layout == "ncdhw" else torch.channels_last_3d)
+    x = _volume(c, gen, torch.contiguous_format if layout == "ncdhw" else torch.channels_last_3d, size)
     weight = (torch.randn(o, c, 3, 3, 3, generator=gen) * (2 / (27 * c)) ** 0.5).cuda()
     bias = torch.randn(o, generator=gen).cuda()
     if impl == "cudnn-3d":
