@@ -35,6 +35,11 @@ MINUTES=${MINUTES:-6}
 PLANNED_MINUTES=${PLANNED_MINUTES:-15}
 RUN=runs/pretrain
 mkdir -p "$OUT" "$RUN"
+# A warm machine keeps the last call's run folder; the trainer would refuse it only after the build.
+if [ -z "${RESUME:-}" ] && compgen -G "$RUN/*.pt" >/dev/null; then
+  echo "$RUN holds a run already: RESUME=1 continues it; for a new run remove it first (rm -rf $RUN)" >&2
+  exit 2
+fi
 export PYTHONUNBUFFERED=1 MAX_JOBS=${MAX_JOBS:-$(nproc)} DCVSM_CUDA=1
 export PYTHONPATH=$PWD:$PWD/python${PYTHONPATH:+:$PYTHONPATH}
 
