@@ -344,11 +344,13 @@ class _ConvEpilogue(nn.Module):
 
     def forward(self, x: torch.Tensor, residual: torch.Tensor | None = None) -> torch.Tensor:
         c = self.conv
-        ieee_float32 = x.dtype == c.weight.dtype == torch.float32 and not _tf32_convolutions()
-        if self.winograd and ieee_float32:
-            return dcvsm_ext.conv3x3_winograd(x, c.weight, c.bias, residual, self.negative_slope, c.dilation[0])
-        if self.depth_unrolled and ieee_float32 and x.shape[2:].numel() >= _DEPTH_UNROLL_MIN_VOXELS:
-            return _depth_unrolled_winograd(x, c.weight, c.bias, residual, self.negative_slope)
+        # The precision test only where a Winograd form is set: it reads the TF32 switches on every call.
+        if ((self.winograd or self.depth_unrolled) and x.dtype == c.weight.dtype == torch.float32
+                and not _tf32_convolutions()):
+            if self.winograd:
+                return dcvsm_ext.conv3x3_winograd(x, c.weight, c.bias, residual, self.negative_slope, c.dilation[0])
+            if x.shape[2:].numel() >= _DEPTH_UNROLL_MIN_VOXELS:
+                return _depth_unrolled_winograd(x, c.weight, c.bias, residual, self.negative_slope)
         if c.transposed:
             transposed = {4: F.conv_transpose2d, 5: F.conv_transpose3d}[c.weight.dim()]
             y = transposed(x, c.weight, None, c.stride, c.padding, c.output_padding, c.groups, c.dilation)
